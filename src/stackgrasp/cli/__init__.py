@@ -42,9 +42,11 @@ def demo() -> None:
 
 
 def _register() -> None:
-    from stackgrasp.cli import bench
+    from stackgrasp.cli import bench, eval as eval_cli, train
 
+    main.add_command(eval_cli.eval_group)
     main.add_command(bench.bench_group)
+    main.add_command(train.train_group)
 
 
 _register()

@@ -1,0 +1,147 @@
+"""``stackgrasp eval``: score saved predictions against ground truth (thin layer over metrics)."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import click
+
+from stackgrasp.utils.io import write_json_atomic
+
+T = TypeVar("T")
+
+
+def _run_reporting_warnings(fn: Callable[[], T]) -> T:
+    """Call ``fn``, echoing its ``UserWarning``s (e.g. ignored files) as ``warning: ...`` on stderr."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        result = fn()
+    for w in caught:
+        if issubclass(w.category, UserWarning):
+            click.echo(f"warning: {w.message}", err=True)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return result
+
+
+def _fmt(value: float | None, percent: bool = True) -> str:
+    if value is None:
+        return "n/a"
+    return f"{100 * value:.1f}" if percent else f"{value:.4f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    """Plain aligned text table: first column left-aligned, others right-aligned."""
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+
+    def line(cells: list[str]) -> str:
+        return "  ".join(
+            str(c).ljust(w) if i == 0 else str(c).rjust(w) for i, (c, w) in enumerate(zip(cells, widths))
+        ).rstrip()
+
+    rule = "  ".join("-" * w for w in widths)
+    return "\n".join([line(header), rule, *(line(r) for r in rows)])
+
+
+def _path_option(name: str, help: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    return click.option(name, type=click.Path(path_type=Path), required=True, help=help)
+
+
+_json_option = click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Also write the metrics as JSON to this file (written atomically).",
+)
+
+
+@click.group("eval")
+def eval_group() -> None:
+    """Score saved predictions against ground truth (GPSR for grasps, AP for detections)."""
+
+
+@eval_group.command("grasps")
+@_path_option("--pred", "Folder with one 'pcdNNNN.txt' per image: lines 'cx cy w h theta score'.")
+@_path_option("--gt", "Cornell-layout folder (pcdNNNNr.png + pcdNNNNcpos.txt).")
+@_json_option
+@click.option("--angle-threshold", type=float, default=30.0, show_default=True,
+              help="A correct grasp differs from a GT rectangle by less than this (degrees, mod 180).")
+@click.option("--iou-threshold", type=float, default=0.25, show_default=True,
+              help="... and overlaps it with IoU greater than this.")
+@click.option("--per-image/--no-per-image", default=False, show_default=True,
+              help="Also print one line per image.")
+def grasps_cmd(
+    pred: Path, gt: Path, json_path: Path | None, angle_threshold: float, iou_threshold: float,
+    per_image: bool,
+) -> None:
+    """Grasp prediction success rate (GPSR) of top-1 grasps, Cornell rectangle criterion."""
+    from stackgrasp.metrics.grasp import evaluate_grasp_dirs
+
+    res = _run_reporting_warnings(
+        lambda: evaluate_grasp_dirs(pred, gt, angle_threshold=angle_threshold, iou_threshold=iou_threshold)
+    )
+    if per_image:
+        rows = [[r.id, "yes" if r.correct else "no", str(r.n_pred), str(r.n_gt)] for r in res.per_image]
+        click.echo(_table(["image", "correct", "predictions", "gt"], rows))
+        click.echo()
+    rows = [
+        ["GPSR (%)", _fmt(res.gpsr)],
+        ["correct", str(res.correct)],
+        ["images", str(res.images)],
+        ["images without GT (left out)", str(len(res.images_without_gt))],
+        ["prediction files ignored (no GT)", str(len(res.unmatched_predictions))],
+        ["angle threshold (deg, <)", f"{res.angle_threshold:g}"],
+        ["IoU threshold (>)", f"{res.iou_threshold:g}"],
+    ]
+    click.echo(_table(["metric", "value"], rows))
+    if json_path is not None:
+        write_json_atomic(json_path, res.to_json())
+        click.echo(f"wrote {json_path}")
+
+
+@eval_group.command("detections")
+@_path_option("--pred", "Folder with DOTA task-1 files 'Task1_<class>.txt': 'image_id score x1 y1 ... x4 y4'.")
+@_path_option("--gt", "Folder with DOTA label files '<image_id>.txt'.")
+@_json_option
+@click.option("--iou-threshold", type=float, default=0.5, show_default=True,
+              help="A detection matches a GT box when their IoU is greater than this.")
+@click.option("--score-threshold", type=float, default=0.5, show_default=True,
+              help="Precision and recall count detections with score >= this.")
+@click.option("--difficult", type=click.Choice(["ignore", "remove", "keep"]), default="ignore",
+              show_default=True,
+              help="Difficult (occluded) objects: ignore = DOTA rule (neither TP nor FP); "
+                   "remove = not objects, detections on them are FP; keep = normal objects.")
+def detections_cmd(
+    pred: Path, gt: Path, json_path: Path | None, iou_threshold: float, score_threshold: float,
+    difficult: str,
+) -> None:
+    """Per-class AP (all-point and VOC07 11-point), precision and recall of rotated detections."""
+    from stackgrasp.metrics.detection import evaluate_detection_dirs
+
+    res = _run_reporting_warnings(
+        lambda: evaluate_detection_dirs(
+            pred, gt, iou_threshold=iou_threshold, score_threshold=score_threshold,
+            difficult=difficult,  # type: ignore[arg-type]
+        )
+    )
+    rows = [
+        [name, str(c.gt), str(c.detections), str(c.tp), str(c.fp), _fmt(c.precision), _fmt(c.recall),
+         _fmt(c.ap), _fmt(c.ap_voc07)]
+        for name, c in res.classes.items()
+    ]
+    rows.append(["mean", str(sum(c.gt for c in res.classes.values())),
+                 str(sum(c.detections for c in res.classes.values())),
+                 str(sum(c.tp for c in res.classes.values())), str(sum(c.fp for c in res.classes.values())),
+                 _fmt(res.precision), _fmt(res.recall), _fmt(res.map), _fmt(res.map_voc07)])
+    click.echo(_table(["class", "gt", "dets", "tp", "fp", "P (%)", "R (%)", "AP (%)", "AP07 (%)"], rows))
+    click.echo(
+        f"images: {res.images}  IoU > {res.iou_threshold:g}  P/R at score >= {res.score_threshold:g}  "
+        f"difficult: {res.difficult}  (mean row: mAP over classes with GT, P/R pooled)"
+    )
+    if json_path is not None:
+        write_json_atomic(json_path, res.to_json())
+        click.echo(f"wrote {json_path}")

@@ -1,0 +1,1 @@
+"""Data: file formats (:mod:`stackgrasp.data.formats`) and datasets."""

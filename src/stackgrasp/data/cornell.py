@@ -1,0 +1,253 @@
+"""Cornell-layout grasp datasets for stage 2: loading, input channels, splits, augmentation.
+
+A sample is ``(image (C, S, S) float32 in [0, 1], grasps (G, 5) float32)`` in input pixels
+(``S = input_size``). Channels by config: ``rgb``; ``rgd`` (red, green, depth: the depth comes
+from ``pcdNNNNd.tiff`` when present, or from the png's blue channel when ``depth_in_blue`` —
+Chu et al.'s preprocessed images); ``rgbd`` (4 channels, depth from the tiff).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from stackgrasp.data.formats import (
+    CornellSample,
+    find_cornell_samples,
+    read_cornell_depth,
+    read_cornell_image,
+    read_cornell_rects,
+)
+from stackgrasp.data.transforms import (
+    GraspAugment,
+    GraspAugmentConfig,
+    compose,
+    crop_resize_matrix,
+    transform_grasps,
+    warp,
+)
+from stackgrasp.errors import FormatError, StackgraspError
+
+
+@dataclass
+class CornellDataConfig:
+    """Where the data is, how it is split, and the training augmentation.
+
+    How an image becomes network input (channels, crop, input size) belongs to the model:
+    see :class:`~stackgrasp.models.grasp.detector.GraspModelConfig`.
+    """
+
+    root: str = ""
+    split: str = "image"  # image | object
+    val_fraction: float = 0.2
+    folds: int = 0  # >0: k-fold cross-validation, `fold` is the held-out part
+    fold: int = 0
+    seed: int = 0
+    objects_file: str | None = None  # object-wise split: lines "pcdNNNN object_id"
+    augment: GraspAugmentConfig = field(default_factory=GraspAugmentConfig)
+
+
+def _normalise_depth(d: np.ndarray) -> np.ndarray:
+    """Depth (any unit) -> [0, 1] by the image's own valid range; holes (0 / NaN) -> 0."""
+    d = d.astype(np.float32)
+    valid = np.isfinite(d) & (d > 0)
+    out = np.zeros_like(d)
+    if valid.any():
+        lo, hi = np.percentile(d[valid], [1, 99])
+        out[valid] = np.clip((d[valid] - lo) / max(hi - lo, 1e-6), 0, 1)
+    return out
+
+
+def load_cornell_input(sample: CornellSample, channels: str, depth_in_blue: bool) -> np.ndarray:
+    """``(H, W, C)`` float32 in ``[0, 1]`` with the configured channels."""
+    if sample.image is None:
+        raise FormatError(sample.cpos, f"no image pcdNNNNr.png found for {sample.id}")
+    rgb = read_cornell_image(sample.image).astype(np.float32) / 255.0
+    if channels == "rgb":
+        if depth_in_blue:
+            raise StackgraspError("channels=rgb but depth_in_blue=true: these images have no blue channel")
+        return rgb
+    if channels not in ("rgd", "rgbd"):
+        raise StackgraspError(f"channels must be rgb, rgd or rgbd, got {channels!r}")
+    if depth_in_blue:
+        if channels == "rgbd":
+            raise StackgraspError("channels=rgbd needs depth tiffs; these images hold depth in the blue channel (use rgd)")
+        return rgb
+    if sample.depth is None:
+        raise FormatError(
+            sample.image,
+            f"channels={channels} needs a depth image {sample.id}d.tiff beside it "
+            "(or set depth_in_blue for R,G,D pngs)",
+        )
+    depth = _normalise_depth(read_cornell_depth(sample.depth))
+    if depth.shape != rgb.shape[:2]:
+        raise FormatError(sample.depth, f"depth shape {depth.shape} differs from image shape {rgb.shape[:2]}")
+    if channels == "rgd":
+        return np.dstack([rgb[..., 0], rgb[..., 1], depth])
+    return np.dstack([rgb, depth])
+
+
+class CornellGraspDataset(Dataset):
+    """Cornell-layout samples as network input; images are decoded once and kept in memory.
+
+    Args:
+        samples: the samples to serve (e.g. one split).
+        channels: ``rgb``, ``rgd`` or ``rgbd``.
+        depth_in_blue: the png's blue channel holds depth (Chu et al.'s R,G,D images).
+        crop_size: centred square crop in source pixels (``None``: the largest square).
+        input_size: network input side ``S`` in pixels.
+        augment: random training augmentation; ``None`` = deterministic crop + resize only.
+        seed: base seed of the augmentation; each (epoch, index) gets its own generator.
+    """
+
+    def __init__(
+        self,
+        samples: Sequence[CornellSample],
+        channels: str = "rgd",
+        depth_in_blue: bool = False,
+        crop_size: int | None = None,
+        input_size: int = 320,
+        augment: GraspAugmentConfig | None = None,
+        seed: int = 0,
+    ):
+        self.samples = list(samples)
+        self.channels = channels
+        self.crop_size = crop_size
+        self.input_size = input_size
+        self.train = augment is not None
+        self.seed = seed
+        self.epoch = 0
+        self.images = [load_cornell_input(s, channels, depth_in_blue) for s in self.samples]
+        self.grasps = [read_cornell_rects(s.cpos).rects for s in self.samples]
+        depth_channel = 2 if channels == "rgd" else (3 if channels == "rgbd" else None)
+        colour = (0, 1) if channels == "rgd" else (0, 1, 2)
+        self.augment = GraspAugment(augment or GraspAugmentConfig(), colour, depth_channel)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def base_matrix(self, index: int) -> np.ndarray:
+        """The deterministic crop + resize of sample ``index`` (source -> input pixels)."""
+        h, w = self.images[index].shape[:2]
+        return crop_resize_matrix((h, w), self.crop_size, self.input_size)
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        image = self.images[index]
+        m = self.base_matrix(index)
+        size = self.input_size
+        rng = None
+        if self.train:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            m = compose(self.augment.random_matrix(size, rng), m)
+        x = warp(image, m, size)
+        if rng is not None:
+            x = self.augment.colour(x, rng)
+        g = transform_grasps(self.grasps[index], m)
+        return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1), dtype=np.float32)), torch.from_numpy(
+            g.astype(np.float32)
+        )
+
+
+def collate_grasps(batch: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Stack images ``(B, C, S, S)``; grasps stay a list of ``(G_i, 5)``."""
+    return torch.stack([b[0] for b in batch]), [b[1] for b in batch]
+
+
+# ---------------------------------------------------------------------------------- splits
+
+
+def image_wise_split(ids: Sequence[str], val_fraction: float = 0.2, seed: int = 0) -> tuple[list[str], list[str]]:
+    """Seeded random split of image ids into (train, val), ``round(val_fraction * N)`` for val."""
+    if not 0 < val_fraction < 1:
+        raise StackgraspError(f"val_fraction must be in (0, 1), got {val_fraction}")
+    ids = sorted(ids)
+    perm = np.random.default_rng(seed).permutation(len(ids))
+    n_val = int(round(val_fraction * len(ids)))
+    val = sorted(ids[i] for i in perm[:n_val])
+    train = sorted(ids[i] for i in perm[n_val:])
+    return train, val
+
+
+def kfold_split(groups: dict[str, str], folds: int, fold: int, seed: int = 0) -> tuple[list[str], list[str]]:
+    """k-fold split over groups (``id -> group``: the id itself image-wise, the object id
+    object-wise): fold ``fold`` of ``folds`` seeded-random group partitions is held out."""
+    if folds < 2 or not 0 <= fold < folds:
+        raise StackgraspError(f"need folds >= 2 and 0 <= fold < folds, got folds={folds}, fold={fold}")
+    keys = sorted(set(groups.values()))
+    if len(keys) < folds:
+        raise StackgraspError(f"{len(keys)} groups cannot be split into {folds} folds")
+    perm = np.random.default_rng(seed).permutation(len(keys))
+    held = {keys[i] for j, i in enumerate(perm) if j % folds == fold}
+    train = sorted(i for i, g in groups.items() if g not in held)
+    val = sorted(i for i, g in groups.items() if g in held)
+    return train, val
+
+
+def read_object_map(path: str | PathLike[str]) -> dict[str, str]:
+    """Object ids per image from a file of lines ``pcdNNNN object_id`` (blank lines and ``#`` comments ok)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "object list not found (lines 'pcdNNNN object_id')")
+    out: dict[str, str] = {}
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise FormatError(path, f"expected 'image_id object_id', got {line!r}", n)
+        if parts[0] in out:
+            raise FormatError(path, f"image {parts[0]} listed twice", n)
+        out[parts[0]] = parts[1]
+    return out
+
+
+def split_samples(samples: Sequence[CornellSample], cfg: CornellDataConfig) -> tuple[list[CornellSample], list[CornellSample]]:
+    """Train / val samples by the config's split (image-wise or object-wise, optional k-fold)."""
+    by_id = {s.id: s for s in samples}
+    if cfg.split == "image":
+        groups = {i: i for i in by_id}
+    elif cfg.split == "object":
+        if not cfg.objects_file:
+            raise StackgraspError(
+                "an object-wise split needs the dataset's object list (objects_file: lines 'pcdNNNN object_id'); "
+                "this dataset provides none — use split=image"
+            )
+        omap = read_object_map(cfg.objects_file)
+        missing = sorted(set(by_id) - set(omap))
+        if missing:
+            raise StackgraspError(f"{cfg.objects_file}: no object id for {len(missing)} images (first: {missing[:3]})")
+        groups = {i: omap[i] for i in by_id}
+    else:
+        raise StackgraspError(f"split must be 'image' or 'object', got {cfg.split!r}")
+    if cfg.folds:
+        train, val = kfold_split(groups, cfg.folds, cfg.fold, cfg.seed)
+    elif cfg.split == "image":
+        train, val = image_wise_split(list(by_id), cfg.val_fraction, cfg.seed)
+    else:
+        keys = sorted(set(groups.values()))
+        tr_keys, va_keys = image_wise_split(keys, cfg.val_fraction, cfg.seed)
+        va = set(va_keys)
+        train = sorted(i for i, g in groups.items() if g not in va)
+        val = sorted(i for i, g in groups.items() if g in va)
+    return [by_id[i] for i in train], [by_id[i] for i in val]
+
+
+def split_digest(ids: Sequence[str]) -> str:
+    """A short fingerprint of a list of ids (recorded in checkpoints and model cards)."""
+    return hashlib.sha256("\n".join(sorted(ids)).encode()).hexdigest()[:16]
+
+
+def load_cornell_splits(cfg: CornellDataConfig) -> tuple[list[CornellSample], list[CornellSample]]:
+    """Find the samples under ``cfg.root`` and split them."""
+    return split_samples(find_cornell_samples(cfg.root), cfg)

@@ -1,0 +1,1 @@
+"""Training engine shared by both stages."""

@@ -1,0 +1,106 @@
+"""Stage-2 training task: G-ResNet on a Cornell-layout dataset, scored by validation GPSR."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from stackgrasp.data.cornell import (
+    CornellDataConfig,
+    CornellGraspDataset,
+    collate_grasps,
+    load_cornell_splits,
+    split_digest,
+)
+from stackgrasp.engine.trainer import TrainConfig
+from stackgrasp.errors import StackgraspError
+from stackgrasp.metrics.grasp import evaluate_grasps
+from stackgrasp.models.grasp.anchors import kmeans_anchor_sizes
+from stackgrasp.models.grasp.detector import GRASP_MODELS, GraspDetector, GraspModelConfig, checkpoint_payload
+from stackgrasp.models.grasp.inference import predict_grasps
+
+
+@dataclass
+class GraspTrainConfig:
+    """Config of ``stackgrasp train grasp`` (YAML file + ``key=value`` overrides)."""
+
+    name: str = "g-resnet50"  # a GRASP_MODELS variant; `model` overrides its fields
+    model: dict[str, Any] = field(default_factory=dict)
+    anchors: str = "kmeans"  # kmeans (3 sizes over the training grasps) | config (model.anchor_sizes)
+    pretrained: str | None = None  # local torchvision state dict of the backbone
+    data: CornellDataConfig = field(default_factory=CornellDataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def model_config(self) -> GraspModelConfig:
+        if self.name not in GRASP_MODELS:
+            raise StackgraspError(f"unknown model name {self.name!r}; expected one of {', '.join(GRASP_MODELS)}")
+        return GraspModelConfig.from_dict({**GRASP_MODELS[self.name], **self.model})
+
+
+class GraspTrainTask:
+    """The :class:`~stackgrasp.engine.trainer.TrainTask` of stage 2."""
+
+    def __init__(self, cfg: GraspTrainConfig):
+        self.cfg = cfg
+        self.model_cfg = cfg.model_config()
+        self.model_cfg.validate()
+        self.train_samples, self.val_samples = load_cornell_splits(cfg.data)
+        if not self.train_samples or not self.val_samples:
+            raise StackgraspError(
+                f"split of {cfg.data.root} gave {len(self.train_samples)} training and {len(self.val_samples)} validation images"
+            )
+        mc = self.model_cfg
+        common = dict(channels=mc.channels, depth_in_blue=mc.depth_in_blue, crop_size=mc.crop_size, input_size=mc.input_size)
+        self._train = CornellGraspDataset(self.train_samples, augment=cfg.data.augment, seed=cfg.data.seed, **common)
+        self._val = CornellGraspDataset(self.val_samples, augment=None, **common)
+        if cfg.anchors == "kmeans":
+            # k-means on the ground truth as the network sees it (deterministic crop + resize)
+            wh = np.concatenate([self._val_like_train_sizes(i) for i in range(len(self._train))])
+            self.model_cfg.anchor_sizes = kmeans_anchor_sizes(wh, 3, seed=cfg.data.seed).round(3).tolist()
+        elif cfg.anchors != "config":
+            raise StackgraspError(f"anchors must be 'kmeans' or 'config', got {cfg.anchors!r}")
+
+    def _val_like_train_sizes(self, i: int) -> np.ndarray:
+        from stackgrasp.data.transforms import transform_grasps
+
+        return transform_grasps(self._train.grasps[i], self._train.base_matrix(i))[:, 2:4]
+
+    # --- TrainTask
+    def build_model(self) -> nn.Module:
+        return GraspDetector(self.model_cfg, self.cfg.pretrained)
+
+    def train_dataset(self) -> CornellGraspDataset:
+        return self._train
+
+    def collate(self, batch):
+        return collate_grasps(batch)
+
+    def loss(self, model: nn.Module, batch, device: torch.device) -> dict[str, torch.Tensor]:
+        images, targets = batch
+        return model(images.to(device), [t.to(device) for t in targets])
+
+    def evaluate(self, model: nn.Module, device: torch.device) -> dict[str, float]:
+        core = model.module if hasattr(model, "module") else model
+        preds = predict_grasps(core, self._val.images, device=device)
+        pred_map = {s.id: np.c_[g, sc] for s, (g, sc) in zip(self.val_samples, preds)}
+        gt_map = {s.id: gt for s, gt in zip(self.val_samples, self._val.grasps)}
+        ev = evaluate_grasps(pred_map, gt_map)
+        return {"fitness": float(ev.gpsr or 0.0), "gpsr": float(ev.gpsr or 0.0), "correct": float(ev.correct), "images": float(ev.images)}
+
+    def checkpoint(self, model: nn.Module, half: bool = False) -> dict[str, Any]:
+        core = model.module if hasattr(model, "module") else model
+        return checkpoint_payload(
+            core,
+            half=half,
+            split={
+                "train_ids_sha": split_digest([s.id for s in self.train_samples]),
+                "val_ids": [s.id for s in self.val_samples],
+            },
+        )
+
+    def describe(self) -> dict[str, Any]:
+        return asdict(self.cfg)

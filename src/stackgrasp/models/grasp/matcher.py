@@ -1,0 +1,66 @@
+"""Positive-anchor assignment for the grasp detector (paper section 3.4.2).
+
+An anchor is positive for a ground-truth grasp when the grasp's centre lies in the anchor's
+feature cell AND their angle difference (modulo 180) is at most ``angle_threshold`` degrees
+(``90 / k`` = 15 for k = 6). When several ground truths claim one anchor, the one with the
+smallest angle difference wins (then the one nearest the cell centre).
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+class GraspMatcher:
+    """Assigns each anchor the index of its ground truth, or -1.
+
+    Args:
+        angle_threshold: maximal angle difference in degrees for a positive.
+    """
+
+    def __init__(self, angle_threshold: float = 15.0):
+        self.angle_threshold = angle_threshold
+
+    def __call__(
+        self, gt: torch.Tensor, grid: tuple[int, int], stride: float, cell_angles: torch.Tensor
+    ) -> torch.Tensor:
+        """Match.
+
+        Args:
+            gt: ``(G, 5)`` ground-truth grasps in input pixels.
+            grid: feature grid ``(H, W)``.
+            stride: cell size in input pixels.
+            cell_angles: ``(A,)`` angles (degrees) of the anchors of one cell.
+
+        Returns:
+            ``(H * W * A,)`` int64: ground-truth index per anchor, -1 for unmatched. Ground
+            truths whose centre lies outside the grid match nothing.
+        """
+        h, w = grid
+        a = cell_angles.numel()
+        out = torch.full((h * w * a,), -1, dtype=torch.long, device=gt.device)
+        if gt.numel() == 0:
+            return out
+        col = torch.floor(gt[:, 0] / stride).long()
+        row = torch.floor(gt[:, 1] / stride).long()
+        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        d = torch.remainder(gt[:, 4:5] - cell_angles[None, :], 180.0)
+        d = torch.minimum(d, 180.0 - d)  # (G, A)
+        ok = (d <= self.angle_threshold + 1e-6) & inside[:, None]
+        g_idx, a_idx = torch.nonzero(ok, as_tuple=True)
+        if g_idx.numel() == 0:
+            return out
+        flat = (row[g_idx] * w + col[g_idx]) * a + a_idx
+        # tie-break: smallest angle difference, then smallest distance to the cell centre
+        cx = (col[g_idx].to(gt.dtype) + 0.5) * stride
+        cy = (row[g_idx].to(gt.dtype) + 0.5) * stride
+        dist = torch.hypot(gt[g_idx, 0] - cx, gt[g_idx, 1] - cy) / stride
+        cost = d[g_idx, a_idx] + 1e-3 * dist
+        order = torch.argsort(cost, stable=True)
+        f, gi = flat[order], g_idx[order]
+        n = f.numel()
+        first = torch.full((h * w * a,), n, dtype=torch.long, device=gt.device)
+        first.scatter_reduce_(0, f, torch.arange(n, device=gt.device), reduce="amin")
+        hit = first < n
+        out[hit] = gi[first[hit]]
+        return out

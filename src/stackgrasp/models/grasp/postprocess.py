@@ -1,0 +1,50 @@
+"""Decoding and rotated NMS: head outputs -> grasps sorted by score, in input-image pixels."""
+
+from __future__ import annotations
+
+import torch
+
+from stackgrasp.geometry import rbox_nms
+from stackgrasp.models.grasp.box_coder import GraspBoxCoder
+
+
+class GraspPostProcessor:
+    """Keeps the ``pre_nms_top_k`` best anchors, decodes them, drops scores below
+    ``score_threshold``, runs rotated NMS at ``nms_threshold`` and keeps ``max_detections``.
+
+    Returns per image ``{'grasps': (n, 5), 'scores': (n,)}`` sorted by descending graspable
+    probability; the first grasp is the one to execute.
+    """
+
+    def __init__(
+        self,
+        box_coder: GraspBoxCoder,
+        score_threshold: float = 0.0,
+        nms_threshold: float = 0.3,
+        pre_nms_top_k: int = 300,
+        max_detections: int = 20,
+    ):
+        self.box_coder = box_coder
+        self.score_threshold = score_threshold
+        self.nms_threshold = nms_threshold
+        self.pre_nms_top_k = pre_nms_top_k
+        self.max_detections = max_detections
+
+    @torch.no_grad()
+    def __call__(self, offsets: torch.Tensor, logits: torch.Tensor, anchors: torch.Tensor) -> list[dict[str, torch.Tensor]]:
+        """``offsets (B, K, 5)``, ``logits (B, K, 2)``, ``anchors (K, 5)`` -> list of B dicts."""
+        scores_all = logits.float().softmax(-1)[..., 1]
+        out = []
+        for b in range(offsets.shape[0]):
+            k = min(self.pre_nms_top_k, scores_all.shape[1])
+            scores, idx = torch.topk(scores_all[b], k)
+            keep = scores >= self.score_threshold
+            scores, idx = scores[keep], idx[keep]
+            grasps = self.box_coder.decode(offsets[b, idx].float(), anchors[idx].float())
+            ok = torch.isfinite(grasps).all(1) & (grasps[:, 2] > 0) & (grasps[:, 3] > 0)
+            grasps, scores = grasps[ok], scores[ok]
+            if grasps.shape[0]:
+                kept = rbox_nms(grasps, scores, self.nms_threshold)[: self.max_detections]
+                grasps, scores = grasps[kept], scores[kept]
+            out.append({"grasps": grasps, "scores": scores})
+        return out
