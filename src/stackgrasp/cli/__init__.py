@@ -42,11 +42,13 @@ def demo() -> None:
 
 
 def _register() -> None:
-    from stackgrasp.cli import bench, eval as eval_cli, train
+    from stackgrasp.cli import bench, eval as eval_cli, model, predict, train
 
-    main.add_command(eval_cli.eval_group)
-    main.add_command(bench.bench_group)
     main.add_command(train.train_group)
+    main.add_command(eval_cli.eval_group)
+    main.add_command(predict.predict_group)
+    main.add_command(model.model_group)
+    main.add_command(bench.bench_group)
 
 
 _register()

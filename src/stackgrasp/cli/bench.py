@@ -25,3 +25,33 @@ def bench_geometry(n_iou: int, n_nms: int, repeats: int, json_path: str | None) 
     click.echo(result.table())
     if json_path:
         write_json_atomic(json_path, result.to_json())
+
+
+@bench_group.command("grasp")
+@click.option("--weights", type=click.Path(dir_okay=False), multiple=True,
+              help="Checkpoint(s) to time besides the paper's g-resnet50 at 320 [default: models/cornell-rgd.pt if present].")
+@click.option("--model", "names", multiple=True, default=("g-resnet50",), show_default=True,
+              help="Named variants to time with random weights.")
+@click.option("--repeats", default=20, show_default=True, help="Timed runs per step (median reported).")
+@click.option("--threads", default=0, help="torch intra-op threads (0: leave as is).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
+def bench_grasp(weights: tuple[str, ...], names: tuple[str, ...], repeats: int, threads: int, json_path: str | None) -> None:
+    """Per-image latency (batch 1, CPU unless CUDA): preprocess / forward / decode+NMS, and total / bare backbone."""
+    from pathlib import Path
+
+    import torch
+
+    from stackgrasp.benchmarks.grasp import latency_table, measure_grasp_latency
+    from stackgrasp.models.grasp.detector import build_grasp_model, load_grasp_model
+
+    if threads:
+        torch.set_num_threads(threads)
+    rows = [measure_grasp_latency(build_grasp_model(n), n, repeats=repeats) for n in names]
+    if not weights and Path("models/cornell-rgd.pt").is_file():
+        weights = ("models/cornell-rgd.pt",)
+    for w in weights:
+        rows.append(measure_grasp_latency(load_grasp_model(w), Path(w).name, repeats=repeats))
+    click.echo(latency_table(rows))
+    click.echo(f"torch threads = {torch.get_num_threads()}; medians of {repeats} runs; batch 1, fp32")
+    if json_path:
+        write_json_atomic(json_path, {"threads": torch.get_num_threads(), "models": [r.to_json() for r in rows]})

@@ -145,3 +145,54 @@ def detections_cmd(
     if json_path is not None:
         write_json_atomic(json_path, res.to_json())
         click.echo(f"wrote {json_path}")
+
+
+@eval_group.command("grasp-model")
+@click.option("--weights", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Grasp-detector checkpoint (.pt).")
+@_path_option("--data", "Cornell-layout folder to run on and score against.")
+@click.option("--split", type=click.Choice(["all", "val"]), default="all", show_default=True,
+              help="all images of --data, or only the validation ids stored in the checkpoint.")
+@click.option("--pred-out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where the prediction files go [default: predictions/<weights stem>-<data name>].")
+@_json_option
+@click.option("--angle-threshold", type=float, default=30.0, show_default=True)
+@click.option("--iou-threshold", type=float, default=0.25, show_default=True)
+def grasp_model_cmd(weights: Path, data: Path, split: str, pred_out: Path | None, json_path: Path | None,
+                    angle_threshold: float, iou_threshold: float) -> None:
+    """Run a grasp detector on a Cornell-layout folder, write its predictions, report GPSR."""
+    import time
+
+    import torch
+
+    from stackgrasp.errors import StackgraspError
+    from stackgrasp.models.grasp.detector import load_grasp_model
+    from stackgrasp.models.grasp.evaluation import evaluate_grasp_model
+
+    model = load_grasp_model(weights)
+    ids = None
+    if split == "val":
+        ckpt = torch.load(weights, map_location="cpu", weights_only=True)
+        ids = (ckpt.get("split") or {}).get("val_ids")
+        if not ids:
+            raise StackgraspError(f"{weights}: the checkpoint stores no validation ids; use --split all")
+    pred_out = pred_out or Path("predictions") / f"{weights.stem}-{data.resolve().name}"
+    t0 = time.perf_counter()
+    res = _run_reporting_warnings(
+        lambda: evaluate_grasp_model(model, data, pred_out, ids, angle_threshold, iou_threshold)
+    )
+    seconds = time.perf_counter() - t0
+    rows = [
+        ["GPSR (%)", _fmt(res.gpsr)],
+        ["correct", str(res.correct)],
+        ["images", str(res.images)],
+        ["images without GT (left out)", str(len(res.images_without_gt))],
+        ["ms per image (load+predict+write)", f"{1e3 * seconds / max(res.images + len(res.images_without_gt), 1):.1f}"],
+    ]
+    click.echo(_table(["metric", "value"], rows))
+    click.echo(f"predictions: {pred_out}")
+    if json_path is not None:
+        out = res.to_json(per_image=False)
+        out["split"] = split
+        out["weights"] = str(weights)
+        write_json_atomic(json_path, out)
+        click.echo(f"wrote {json_path}")

@@ -8,6 +8,7 @@ or a value of the wrong type is an error naming the key and the file.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Sequence
@@ -20,6 +21,8 @@ import yaml
 from stackgrasp.errors import FormatError, StackgraspError
 
 T = TypeVar("T")
+
+_YAML11_EXP_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:
@@ -63,6 +66,8 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise StackgraspError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str) and _YAML11_EXP_FLOAT.fullmatch(value.strip()):
+            value = float(value)  # PyYAML (YAML 1.1) reads 1e-4, without a dot, as a string
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise StackgraspError(f"{where}: expected a number, got {value!r}")
         return float(value)

@@ -3,7 +3,8 @@
 A :class:`TrainTask` says what to build and how to score it; the :class:`Trainer` does the
 rest: seeded data order, optimiser and learning-rate schedule, bf16 autocast on CPU, optional
 EMA of the weights, a progress bar, validation every epoch, ``last.pt`` / ``best.pt`` written
-atomically, resume after interruption (Ctrl-C saves first), and DDP under ``torchrun``
+atomically after every epoch, exact resume after an interruption (Ctrl-C or a lost machine
+costs at most the epoch in progress), and DDP under ``torchrun``
 (gloo on CPU, nccl on GPUs). Everything a run needs to restart is in ``last.pt``.
 """
 
@@ -293,10 +294,12 @@ class Trainer:
                 if self.distributed:
                     dist.barrier()
         except KeyboardInterrupt:
-            if self.is_main:
-                # keep the progress of the interrupted epoch: resume re-runs it from these weights
-                self._save_last(model, optimizer, ema, epoch, best, history)
-                self._log(f"interrupted: progress saved to {last_path}; run the same command again to resume")
+            # last.pt still holds the last finished epoch: resuming repeats the interrupted one
+            # exactly as it would have run (the few steps done in it are dropped)
+            self._log(
+                f"interrupted in epoch {epoch + 1}: {last_path} holds the {epoch} finished epoch(s); "
+                "run the same command again to resume"
+            )
             raise
         finally:
             if self.distributed and dist.is_initialized():

@@ -56,6 +56,12 @@ def _load_state_dict(model: nn.Module, path: str | PathLike[str], name: str) -> 
             f"{path}: does not fit backbone {name}: {len(missing)} of its tensors are missing "
             f"(first: {missing[:3]})"
         )
+    unexpected = [k for k in state if k not in own and not k.startswith(classifier)]
+    if unexpected:
+        raise StackgraspError(
+            f"{path}: does not fit backbone {name}: {len(unexpected)} of its tensors are not in {name} "
+            f"(first: {unexpected[:3]}); is it another architecture's file?"
+        )
     adapted = {}
     for k, v in state.items():
         if k.startswith(classifier) or k not in own:

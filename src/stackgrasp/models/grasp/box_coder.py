@@ -42,13 +42,16 @@ class GraspBoxCoder:
         """Offsets ``(..., 5)`` + anchors ``(..., 5)`` -> grasps ``(..., 5)``, ``theta`` in ``[0, 180)``."""
         tw = offsets[..., 2].clamp(max=self.clamp_log_size)
         th = offsets[..., 3].clamp(max=self.clamp_log_size)
+        theta = torch.remainder(anchors[..., 4] + offsets[..., 4] * self.angle_unit, 180.0)
+        # remainder of a tiny negative angle rounds to exactly 180: keep [0, 180)
+        theta = torch.where(theta >= 180.0, theta - 180.0, theta)
         return torch.stack(
             [
                 anchors[..., 0] + offsets[..., 0] * anchors[..., 2],
                 anchors[..., 1] + offsets[..., 1] * anchors[..., 3],
                 anchors[..., 2] * torch.exp(tw),
                 anchors[..., 3] * torch.exp(th),
-                torch.remainder(anchors[..., 4] + offsets[..., 4] * self.angle_unit, 180.0),
+                theta,
             ],
             -1,
         )

@@ -161,7 +161,11 @@ CHECKPOINT_KIND = "stackgrasp.grasp_detector"
 
 def checkpoint_payload(model: GraspDetector, half: bool = False, **extra: Any) -> dict[str, Any]:
     """A checkpoint dict: weights (optionally fp16) + full model config + anchors + ``extra``."""
-    state = {k: (v.half() if half and v.is_floating_point() else v).clone() for k, v in model.state_dict().items()}
+    # anchors are geometry (pixels), not weights: fp16 would round them (37.123 -> 37.125)
+    state = {
+        k: (v.half() if half and v.is_floating_point() and not k.startswith("anchor_generator.") else v).clone()
+        for k, v in model.state_dict().items()
+    }
     return {
         "kind": CHECKPOINT_KIND,
         "format_version": 1,

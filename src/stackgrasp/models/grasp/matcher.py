@@ -34,7 +34,8 @@ class GraspMatcher:
 
         Returns:
             ``(H * W * A,)`` int64: ground-truth index per anchor, -1 for unmatched. Ground
-            truths whose centre lies outside the grid match nothing.
+            truths whose centre lies outside the grid, or that are not finite with positive
+            ``w``, ``h``, match nothing.
         """
         h, w = grid
         a = cell_angles.numel()
@@ -44,6 +45,8 @@ class GraspMatcher:
         col = torch.floor(gt[:, 0] / stride).long()
         row = torch.floor(gt[:, 1] / stride).long()
         inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        # an invalid ground truth (NaN/inf, zero or negative size) would give infinite targets
+        inside &= torch.isfinite(gt).all(1) & (gt[:, 2] > 0) & (gt[:, 3] > 0)
         d = torch.remainder(gt[:, 4:5] - cell_angles[None, :], 180.0)
         d = torch.minimum(d, 180.0 - d)  # (G, A)
         ok = (d <= self.angle_threshold + 1e-6) & inside[:, None]

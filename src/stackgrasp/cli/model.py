@@ -1,0 +1,32 @@
+"""``stackgrasp model ...``: facts about the model variants."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from stackgrasp.utils.io import write_json_atomic
+
+
+@click.group("model")
+def model_group() -> None:
+    """Inspect model variants."""
+
+
+@model_group.command("info")
+@click.argument("name")
+@click.option("--classes", type=int, default=None, help="Object classes (stage-1 detectors only).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Also write the facts as JSON.")
+def model_info_cmd(name: str, classes: int | None, json_path: Path | None) -> None:
+    """Learnable parameters and output shapes of model NAME (e.g. g-resnet50, r-yolov3)."""
+    from stackgrasp.models.registry import model_info
+
+    info = model_info(name, classes)
+    click.echo(f"model       {info['name']}")
+    click.echo(f"parameters  {info['parameters']:,}")
+    click.echo(f"input       {info['input']}")
+    for shape in info["outputs"]:
+        click.echo(f"output      {shape}")
+    if json_path:
+        write_json_atomic(json_path, info)

@@ -1,0 +1,147 @@
+"""The shared training engine on stage 2: checkpoints, resume, determinism, Ctrl-C, DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from stackgrasp.engine.config import load_config
+from stackgrasp.engine.grasp import GraspTrainConfig, GraspTrainTask
+from stackgrasp.engine.trainer import Trainer, lr_factor, TrainConfig
+from stackgrasp.models.grasp.detector import load_grasp_model
+
+
+def tiny_config(root: Path, *extra: str) -> GraspTrainConfig:
+    return load_config(
+        GraspTrainConfig,
+        None,
+        [
+            "name=g-resnet18",
+            "model.input_size=64",
+            "model.feature_stride=16",
+            "model.head_channels=32",
+            "model.depth_in_blue=true",
+            "model.pre_nms_top_k=50",
+            f"data.root={root}",
+            "data.val_fraction=0.25",
+            "data.augment.rotation=180",
+            "train.batch_size=3",
+            "train.epochs=2",
+            "train.lr=0.001",
+            "train.warmup_epochs=0",
+            "train.ema=0.9",
+            "train.threads=1",
+            *extra,
+        ],
+    )
+
+
+def run(root: Path, out: Path, *extra: str, resume: bool = True) -> dict:
+    cfg = tiny_config(root, *extra)
+    return Trainer(GraspTrainTask(cfg), cfg.train, out, resume=resume, quiet=True).run()
+
+
+def weights(path: Path) -> dict[str, torch.Tensor]:
+    return torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
+
+
+def test_train_writes_checkpoints_and_results(tiny_cornell, tmp_path):
+    out = tmp_path / "run"
+    res = run(tiny_cornell, out)
+    assert (out / "last.pt").is_file() and (out / "best.pt").is_file()
+    assert not list(out.glob(".*.tmp"))  # atomic writes leave nothing behind
+    hist = json.loads((out / "results.json").read_text())["history"]
+    assert [h["epoch"] for h in hist] == [1, 2]
+    assert all(0.0 <= h["val_gpsr"] <= 1.0 and h["train_loss"] > 0 for h in hist)
+    assert res["best_fitness"] == max(h["val_gpsr"] for h in hist)
+    model = load_grasp_model(out / "best.pt")  # --weights alone is enough
+    assert model.config.input_size == 64 and len(model.config.anchor_sizes) == 3
+    ckpt = torch.load(out / "best.pt", weights_only=False)
+    assert ckpt["split"]["val_ids"] and ckpt["task_config"]["data"]["root"] == str(tiny_cornell)
+
+
+def test_ctrl_c_then_resume_equals_uninterrupted_run(tiny_cornell, tmp_path):
+    run(tiny_cornell, tmp_path / "straight", "train.epochs=2")
+    out = tmp_path / "split"
+    cfg = tiny_config(tiny_cornell, "train.epochs=2")
+    task = GraspTrainTask(cfg)
+    calls = {"n": 0}
+    real = task.loss
+
+    def interrupting_loss(model, batch, device):
+        calls["n"] += 1
+        if calls["n"] == 4:  # second step of the second epoch (2 steps per epoch)
+            raise KeyboardInterrupt
+        return real(model, batch, device)
+
+    task.loss = interrupting_loss
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(task, cfg.train, out, quiet=True).run()
+    state = torch.load(out / "last.pt", weights_only=False)["train_state"]
+    assert state["epoch"] == 1 and len(state["history"]) == 1
+    res = run(tiny_cornell, out, "train.epochs=2")  # resumes at epoch 2
+    assert [h["epoch"] for h in res["history"]] == [1, 2]
+    a, b = weights(tmp_path / "straight" / "last.pt"), weights(out / "last.pt")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=f"tensor {k} differs after resume")
+
+
+def test_same_seed_same_weights_other_seed_differs(tiny_cornell, tmp_path):
+    run(tiny_cornell, tmp_path / "a", "train.epochs=1")
+    run(tiny_cornell, tmp_path / "b", "train.epochs=1")
+    run(tiny_cornell, tmp_path / "c", "train.epochs=1", "train.seed=1")
+    a, b, c = (weights(tmp_path / x / "last.pt") for x in "abc")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_finished_run_does_nothing(tiny_cornell, tmp_path):
+    run(tiny_cornell, tmp_path / "r", "train.epochs=1")
+    before = (tmp_path / "r" / "last.pt").stat().st_mtime_ns
+    res = run(tiny_cornell, tmp_path / "r", "train.epochs=1")
+    assert res["epochs"] == 1 and (tmp_path / "r" / "last.pt").stat().st_mtime_ns == before
+
+
+def test_lr_schedules():
+    cfg = TrainConfig(epochs=10, warmup_epochs=0, scheduler="exponential", gamma=0.9)
+    assert lr_factor(cfg, 0) == 1.0 and lr_factor(cfg, 3.5) == pytest.approx(0.9**3)
+    cfg = TrainConfig(epochs=10, warmup_epochs=2, scheduler="cosine", min_lr_ratio=0.0)
+    assert lr_factor(cfg, 1.0) == pytest.approx(0.5, abs=1e-6)
+    assert lr_factor(cfg, 2.0) == pytest.approx(1.0) and lr_factor(cfg, 10.0) == pytest.approx(0.0, abs=1e-12)
+    assert lr_factor(cfg, 6.0) == pytest.approx(0.5)
+
+
+def test_bad_config_values_are_named(tiny_cornell):
+    from stackgrasp.errors import StackgraspError
+
+    with pytest.raises(StackgraspError, match="train.epochs"):
+        tiny_config(tiny_cornell, "train.epochs=many")
+    with pytest.raises(StackgraspError, match="nope"):
+        tiny_config(tiny_cornell, "train.nope=1")
+
+
+def test_ddp_two_cpu_processes_gloo(tiny_cornell, tmp_path):
+    """torchrun with 2 CPU processes on gloo: each trains on its share, rank 0 writes the checkpoint."""
+    out = tmp_path / "ddp"
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29531",
+        "-m", "stackgrasp", "train", "grasp", "--out", str(out), "--quiet",
+        "name=g-resnet18", "model.input_size=64", "model.feature_stride=16", "model.head_channels=32",
+        "model.depth_in_blue=true", "model.pre_nms_top_k=50", f"data.root={tiny_cornell}", "data.val_fraction=0.25",
+        "train.batch_size=3", "train.epochs=1", "train.threads=1",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    hist = json.loads((out / "results.json").read_text())["history"]
+    assert len(hist) == 1
+    # 6 training images, 2 processes x batch 3 -> one step of 6 images per epoch
+    assert hist[0]["images_per_second"] > 0
+    load_grasp_model(out / "best.pt")
