@@ -26,12 +26,10 @@ numbers with ``repr`` precision (exact round trip) and raise ``ValueError`` on b
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import os
 import re
-import secrets
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +38,7 @@ from typing import Any, Union
 import numpy as np
 
 from stackgrasp.errors import FormatError, MissingFileError
+from stackgrasp.utils.io import write_bytes_atomic, write_text_atomic
 from stackgrasp.geometry import corners_to_rbox, normalize_grasp, normalize_obox, rbox_to_corners
 
 __all__ = [
@@ -201,24 +200,6 @@ def _fmt(value: float) -> str:
     return repr(float(value))
 
 
-def _atomic_write_text(path: PathLike, text: str) -> None:
-    """Write ``text`` (UTF-8, ``\\n`` line ends) to ``path`` via a temporary file + ``os.replace``."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # mode honours the umask
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
 def _check_name(name: Any, what: str, numeric_ok: bool = False) -> str:
     """A single whitespace-free token (class name or image id) for a text line."""
     if not isinstance(name, str) or not name:
@@ -303,7 +284,7 @@ def write_cornell_rects(path: PathLike, rects_or_corners: Any) -> None:
     """
     corners = _boxes_to_corners(rects_or_corners, "rects_or_corners", "grasps")
     text = "".join(f"{_fmt(x)} {_fmt(y)}\n" for x, y in corners.reshape(-1, 2))
-    _atomic_write_text(path, text)
+    write_text_atomic(path, text)
 
 
 def _decode_image(path: PathLike, kind: str) -> np.ndarray:
@@ -376,16 +357,7 @@ def write_depth_png(path: PathLike, depth: Any, scale: float = 0.001) -> None:
     ok, buf = cv2.imencode(".png", units.astype(np.uint16))
     if not ok:
         raise ValueError("depth: OpenCV could not encode the PNG")
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        tmp.write_bytes(buf.tobytes())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    write_bytes_atomic(path, buf.tobytes())
 
 
 @dataclass
@@ -486,7 +458,7 @@ def write_jacquard_grasps(path: PathLike, grasps: Any) -> None:
     text = "".join(
         f"{_fmt(cx)};{_fmt(cy)};{_fmt(t)};{_fmt(w)};{_fmt(h)}\n" for (cx, cy, w, h, _), t in zip(g, jtheta)
     )
-    _atomic_write_text(path, text)
+    write_text_atomic(path, text)
 
 
 # --------------------------------------------------------------------------------------
@@ -613,7 +585,7 @@ def write_dota_labels(
     for c, name, flag in zip(corners, names, flags):
         coords = " ".join(_fmt(v) for v in c.reshape(-1))
         parts.append(f"{coords} {name} {int(flag)}\n")
-    _atomic_write_text(path, "".join(parts))
+    write_text_atomic(path, "".join(parts))
 
 
 def read_dota_label_dir(directory: PathLike) -> dict[str, DotaLabels]:
@@ -714,7 +686,7 @@ def _write_task1(path: PathLike, det: DotaDetections) -> None:
     for image_id, score, c in zip(det.image_ids, scores, corners):
         _check_name(image_id, "image id", numeric_ok=True)
         parts.append(f"{image_id} {_fmt(score)} " + " ".join(_fmt(v) for v in c.reshape(-1)) + "\n")
-    _atomic_write_text(path, "".join(parts))
+    write_text_atomic(path, "".join(parts))
 
 
 def write_dota_task1_dir(
@@ -788,7 +760,7 @@ def write_grasp_predictions(path: PathLike, grasps: Any, scores: Any) -> None:
     if np.any(g[:, 2:4] < 0):
         raise ValueError("grasps: w and h must be >= 0")
     text = "".join(" ".join(_fmt(v) for v in (*row, score)) + "\n" for row, score in zip(g, s))
-    _atomic_write_text(path, text)
+    write_text_atomic(path, text)
 
 
 def read_grasp_prediction_dir(directory: PathLike) -> dict[str, np.ndarray]:

@@ -22,6 +22,9 @@ def atomic_open(path: str | PathLike[str], mode: str = "w", **kwargs: Any) -> It
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # like a plain open(): mkstemp would leave 0600
     try:
         with os.fdopen(fd, mode, **kwargs) as f:
             yield f
@@ -37,9 +40,15 @@ def atomic_open(path: str | PathLike[str], mode: str = "w", **kwargs: Any) -> It
 
 
 def write_text_atomic(path: str | PathLike[str], text: str) -> None:
-    """Write ``text`` to ``path`` atomically (UTF-8)."""
-    with atomic_open(path, "w", encoding="utf-8") as f:
+    """Write ``text`` to ``path`` atomically (UTF-8, ``\n`` line ends on every platform)."""
+    with atomic_open(path, "w", encoding="utf-8", newline="\n") as f:
         f.write(text)
+
+
+def write_bytes_atomic(path: str | PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_open(path, "wb") as f:
+        f.write(data)
 
 
 def write_json_atomic(path: str | PathLike[str], obj: Any, indent: int = 2) -> None:

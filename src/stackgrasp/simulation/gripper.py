@@ -1,0 +1,247 @@
+"""A simulated parallel-jaw gripper (Robotiq 2F-85-like) and top-down grasp trials.
+
+The gripper is a floating palm moved by a fixed constraint (force-limited, so it stops when
+it hits something) with two fingers on prismatic joints; the opening runs along the
+gripper's local y axis, the approach along its -z. Its tool centre point (TCP) lies between
+the two fingertips at the level of their lowest point.
+
+A trial (:meth:`SimGripper.try_grasp`) is: open, appear above the grasp, descend, close with
+a force limit, lift, and check that the target came up held between both fingers. It records
+whether the gripper touched other objects on the way (the paper's "erroneous touches").
+Scene state is saved once and restored before every trial, so trials are independent.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from stackgrasp.simulation.meshes import matrix_to_quaternion, rpy_to_matrix
+
+__all__ = ["GraspOutcome", "GripperConfig", "SimGripper"]
+
+_PARK = (0.0, 0.0, 5.0)
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    """Gripper geometry (metres), forces (N) and motion (m/s, s).
+
+    ``finger_width`` is the pad size across the closing direction (the grasp rectangle's
+    ``h``); ``max_opening`` the stroke (2F-85: 85 mm).
+    """
+
+    max_opening: float = 0.085
+    finger_width: float = 0.022
+    finger_thickness: float = 0.008
+    finger_length: float = 0.045
+    palm_size: tuple[float, float, float] = (0.04, 0.13, 0.03)
+    palm_mass: float = 0.9
+    finger_mass: float = 0.05
+    grip_force: float = 20.0
+    finger_speed: float = 0.1
+    finger_friction: float = 1.0
+    move_force: float = 250.0
+    approach_height: float = 0.06
+    lift_height: float = 0.08
+    speed: float = 0.35
+    close_time: float = 0.3
+    hold_time: float = 0.15
+    reach_tolerance: float = 0.005
+
+
+@dataclass(frozen=True)
+class GraspOutcome:
+    """Result of one grasp trial.
+
+    ``outcome`` is one of ``"success"``, ``"collision"`` (gripper overlaps something where it
+    appears), ``"blocked"`` (stopped before reaching the grasp depth), ``"empty"`` (closed
+    on nothing) or ``"slipped"`` (the target did not come up).
+    """
+
+    success: bool
+    outcome: str
+    touched_others: bool
+    final_width: float
+    lift: float
+
+
+class SimGripper:
+    """The gripper in a PyBullet client; create it *before* ``saveState`` so trials can restore state."""
+
+    def __init__(self, client: int, config: GripperConfig | None = None) -> None:
+        import pybullet as pb
+
+        self.client = client
+        self.config = cfg = config or GripperConfig()
+        px, py, pz = (s / 2 for s in cfg.palm_size)
+        palm_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[px, py, pz], physicsClientId=client)
+        palm_vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[px, py, pz], rgbaColor=[0.2, 0.2, 0.22, 1], physicsClientId=client)
+        half = [cfg.finger_width / 2, cfg.finger_thickness / 2, cfg.finger_length / 2]
+        fingers_col, fingers_vis = [], []
+        for sign in (1.0, -1.0):
+            frame = [0.0, sign * cfg.finger_thickness / 2, 0.0]
+            fingers_col.append(pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, collisionFramePosition=frame, physicsClientId=client))
+            fingers_vis.append(
+                pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, visualFramePosition=frame, rgbaColor=[0.35, 0.35, 0.38, 1], physicsClientId=client)
+            )
+        # base frame = palm centre; the TCP is finger_length + palm half-height below it
+        self._tcp_offset = cfg.finger_length + pz
+        finger_z = -(pz + cfg.finger_length / 2)
+        self.body = pb.createMultiBody(
+            baseMass=cfg.palm_mass,
+            baseCollisionShapeIndex=palm_col,
+            baseVisualShapeIndex=palm_vis,
+            basePosition=list(_PARK),
+            linkMasses=[cfg.finger_mass, cfg.finger_mass],
+            linkCollisionShapeIndices=fingers_col,
+            linkVisualShapeIndices=fingers_vis,
+            linkPositions=[[0.0, 0.0, finger_z], [0.0, 0.0, finger_z]],
+            linkOrientations=[[0, 0, 0, 1], [0, 0, 0, 1]],
+            linkInertialFramePositions=[[0.0, cfg.finger_thickness / 2, 0.0], [0.0, -cfg.finger_thickness / 2, 0.0]],
+            linkInertialFrameOrientations=[[0, 0, 0, 1], [0, 0, 0, 1]],
+            linkParentIndices=[0, 0],
+            linkJointTypes=[pb.JOINT_PRISMATIC, pb.JOINT_PRISMATIC],
+            linkJointAxis=[[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]],
+            physicsClientId=client,
+        )
+        for j in (0, 1):
+            pb.changeDynamics(
+                self.body, j, lateralFriction=cfg.finger_friction, spinningFriction=0.002, frictionAnchor=1,
+                jointLowerLimit=0.0, jointUpperLimit=cfg.max_opening / 2, physicsClientId=client,
+            )
+        self._constraint = pb.createConstraint(
+            self.body, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0], list(_PARK), physicsClientId=client
+        )
+        self._orn = (0.0, 0.0, 0.0, 1.0)
+        self.park()
+
+    # -- poses ------------------------------------------------------------------------------
+    def _base_pose(self, tcp: np.ndarray, yaw: float) -> tuple[list[float], tuple[float, float, float, float]]:
+        """Palm pose for a TCP position and a closing direction at ``yaw`` (radians, world, about +z)."""
+        q = matrix_to_quaternion(rpy_to_matrix((0.0, 0.0, yaw - math.pi / 2)))
+        base = np.asarray(tcp, dtype=np.float64) + [0.0, 0.0, self._tcp_offset]
+        return base.tolist(), q
+
+    def tcp_position(self) -> np.ndarray:
+        """Current TCP position (world, metres)."""
+        import pybullet as pb
+
+        p, _ = pb.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
+        return np.asarray(p) - [0.0, 0.0, self._tcp_offset]
+
+    def width(self) -> float:
+        """Current opening between the finger pads (metres)."""
+        import pybullet as pb
+
+        return float(sum(pb.getJointState(self.body, j, physicsClientId=self.client)[0] for j in (0, 1)))
+
+    def teleport(self, tcp: np.ndarray, yaw: float, opening: float) -> None:
+        """Put the gripper at a TCP pose with the fingers ``opening`` metres apart, at rest."""
+        import pybullet as pb
+
+        base, q = self._base_pose(tcp, yaw)
+        self._orn = q
+        pb.resetBasePositionAndOrientation(self.body, base, q, physicsClientId=self.client)
+        pb.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
+        half = float(np.clip(opening / 2, 0.0, self.config.max_opening / 2))
+        for j in (0, 1):
+            pb.resetJointState(self.body, j, half, 0.0, physicsClientId=self.client)
+        self._hold_fingers(half, self.config.grip_force * 4)
+        pb.changeConstraint(self._constraint, base, jointChildFrameOrientation=q, maxForce=self.config.move_force, physicsClientId=self.client)
+
+    def park(self) -> None:
+        """Move the gripper out of the way (far above the table), open."""
+        self.teleport(np.asarray(_PARK), 0.0, self.config.max_opening)
+
+    def _hold_fingers(self, half: float, force: float) -> None:
+        import pybullet as pb
+
+        for j in (0, 1):
+            pb.setJointMotorControl2(
+                self.body, j, pb.POSITION_CONTROL, targetPosition=half, force=force,
+                maxVelocity=self.config.finger_speed, physicsClientId=self.client,
+            )
+
+    # -- motion ---------------------------------------------------------------------------
+    def _move_tcp(self, world, target: np.ndarray, yaw: float, others: set[int]) -> bool:
+        """Move the TCP in a straight line to ``target``; True if any body in ``others`` was touched."""
+        import pybullet as pb
+
+        start = self.tcp_position()
+        dist = float(np.linalg.norm(target - start))
+        steps = max(1, int(math.ceil(dist / self.config.speed / world.config.time_step)))
+        touched = False
+        for k in range(1, steps + 1):
+            p = start + (target - start) * (k / steps)
+            base, q = self._base_pose(p, yaw)
+            pb.changeConstraint(self._constraint, base, jointChildFrameOrientation=q, maxForce=self.config.move_force, physicsClientId=self.client)
+            pb.stepSimulation(physicsClientId=self.client)
+            if not touched and k % 4 == 0:
+                touched = self._touching(others)
+        world.step(12)
+        return touched or self._touching(others)
+
+    def _touching(self, bodies: set[int]) -> bool:
+        import pybullet as pb
+
+        for c in pb.getContactPoints(bodyA=self.body, physicsClientId=self.client):
+            if c[2] in bodies:
+                return True
+        return False
+
+    def _finger_contacts(self, body: int) -> tuple[bool, bool]:
+        import pybullet as pb
+
+        pts = pb.getContactPoints(bodyA=self.body, bodyB=body, physicsClientId=self.client)
+        return any(c[3] == 0 for c in pts), any(c[3] == 1 for c in pts)
+
+    def _close(self, world) -> None:
+        """Step until the fingers stop (or ``close_time`` passes)."""
+        import pybullet as pb
+
+        steps = int(self.config.close_time / world.config.time_step)
+        done = 0
+        while done < steps:
+            world.step(6)
+            done += 6
+            if done >= 18 and all(abs(pb.getJointState(self.body, j, physicsClientId=self.client)[1]) < 0.005 for j in (0, 1)):
+                break
+
+    # -- a grasp trial -------------------------------------------------------------------
+    def try_grasp(self, world, target: int, tcp: np.ndarray, yaw: float, opening: float) -> GraspOutcome:
+        """Attempt a top-down grasp of body ``target`` with the TCP at ``tcp`` (world) and the closing direction at ``yaw``.
+
+        Leaves the world in the state after the trial; restore it before the next one.
+        """
+        import pybullet as pb
+
+        cfg = self.config
+        others = {o.body for o in world.objects if o.body != target} | {world.table}
+        tcp = np.asarray(tcp, dtype=np.float64)
+        pre = tcp + [0.0, 0.0, cfg.approach_height]
+        self.teleport(pre, yaw, opening)
+        pb.performCollisionDetection(physicsClientId=self.client)
+        if pb.getContactPoints(bodyA=self.body, physicsClientId=self.client) or any(
+            pb.getClosestPoints(self.body, o.body, 0.0, physicsClientId=self.client) for o in world.objects
+        ):
+            return GraspOutcome(False, "collision", True, self.width(), 0.0)
+        touched = self._move_tcp(world, tcp, yaw, others - {world.table})
+        if np.linalg.norm(self.tcp_position() - tcp) > cfg.reach_tolerance:
+            return GraspOutcome(False, "blocked", touched, self.width(), 0.0)
+        self._hold_fingers(0.0, cfg.grip_force)
+        self._close(world)
+        z0 = world.pose(next(o for o in world.objects if o.body == target))[0][2]
+        touched |= self._move_tcp(world, tcp + [0.0, 0.0, cfg.lift_height], yaw, others - {world.table})
+        world.step(int(cfg.hold_time / world.config.time_step))
+        width = self.width()
+        z1 = world.pose(next(o for o in world.objects if o.body == target))[0][2]
+        lift = float(z1 - z0)
+        left, right = self._finger_contacts(target)
+        if width < 0.001:
+            return GraspOutcome(False, "empty", touched, width, lift)
+        if lift > 0.5 * cfg.lift_height and left and right:
+            return GraspOutcome(True, "success", touched, width, lift)
+        return GraspOutcome(False, "slipped", touched, width, lift)

@@ -1,0 +1,64 @@
+"""Simulated gripper and grasp labels: a grasp across an object lifts it, bad ones fail for the right reason."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pb = pytest.importorskip("pybullet")
+
+from stackgrasp.simulation.camera import SimCamera, d415_intrinsics, top_down_pose  # noqa: E402
+from stackgrasp.simulation.grasps import GraspConfig, label_grasps, sample_grasp_candidates  # noqa: E402
+from stackgrasp.simulation.gripper import SimGripper  # noqa: E402
+from stackgrasp.simulation.labels import label_objects  # noqa: E402
+from stackgrasp.simulation.objects import get_spec, nominal_appearance  # noqa: E402
+from stackgrasp.simulation.scene import PileWorld  # noqa: E402
+
+
+@pytest.fixture()
+def pencil_world():
+    with PileWorld() as world:
+        spec = get_spec("pen_pencil_hb")
+        obj = world.place_flat(spec, nominal_appearance(spec), (0.0, 0.0), 0.0)  # long axis along world x
+        world.settle(0.5)
+        yield world, obj
+
+
+def test_grasp_across_lifts_and_along_fails(pencil_world):
+    world, obj = pencil_world
+    gripper = SimGripper(world.client)
+    state = pb.saveState(physicsClientId=world.client)
+    x, y, _ = world.pose(obj)[0]
+    across = gripper.try_grasp(world, obj.body, np.array([x, y, 0.0015]), math.pi / 2, 0.03)
+    assert across.success and across.outcome == "success" and not across.touched_others
+    assert across.lift > 0.05 and 0.005 < across.final_width < 0.015
+    pb.restoreState(state, physicsClientId=world.client)
+    beside = gripper.try_grasp(world, obj.body, np.array([x, y + 0.05, 0.0015]), math.pi / 2, 0.03)
+    assert not beside.success and beside.outcome == "empty"
+    pb.restoreState(state, physicsClientId=world.client)
+    # closing along the 165 mm pencil cannot work: the fingers land on it
+    along = gripper.try_grasp(world, obj.body, np.array([x, y, 0.0015]), 0.0, 0.085)
+    assert not along.success
+
+
+def test_candidates_and_labels_on_a_single_object(pencil_world):
+    world, obj = pencil_world
+    cam = SimCamera(world.client, d415_intrinsics(), top_down_pose(0.6))
+    frame = cam.render()
+    mask = frame.seg == obj.body
+    cands = sample_grasp_candidates(mask, frame.depth, cam, np.random.default_rng(0), 6, GraspConfig(across_fraction=1.0))
+    assert len(cands) == 6
+    for c in cands:
+        assert mask[int(round(c.rect[1])), int(round(c.rect[0]))]  # centred on the object
+        assert abs(((c.rect[4] - 90.0) + 90) % 180 - 90) < 35  # closing across the pencil (long axis at 0 deg)
+        assert 0.005 + 0.02 < c.opening <= 0.085
+        assert c.tcp[2] >= 0.0015 - 1e-9
+        assert c.rect[3] == pytest.approx(0.022 * cam.intrinsics.fx / (0.6 - 0.0072), rel=0.05)  # finger width in px
+    labels = label_objects(world, cam, frame.seg)
+    before = world.pose(obj)[0]
+    grasps = label_grasps(world, cam, frame.seg, frame.depth, labels, np.random.default_rng(1), GraspConfig(trials_per_object=3, across_fraction=1.0, angle_jitter_deg=2.0))
+    assert len(grasps) == 3 and sum(g.success for g in grasps) >= 2
+    assert np.allclose(world.pose(obj)[0], before)  # the scene is restored after the trials
+    assert pb.getNumBodies(physicsClientId=world.client) == 2  # table + pencil: the gripper is gone
