@@ -50,5 +50,11 @@ def _register() -> None:
     main.add_command(model.model_group)
     main.add_command(bench.bench_group)
 
+    from stackgrasp.cli import detector
+
+    train.train_group.add_command(detector.train_detector)
+    eval_cli.eval_group.add_command(detector.eval_detector)
+    predict.predict_group.add_command(detector.predict_detector)
+
 
 _register()

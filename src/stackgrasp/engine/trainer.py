@@ -10,7 +10,6 @@ costs at most the epoch in progress), and DDP under ``torchrun``
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -222,7 +221,7 @@ class Trainer:
             num_workers=cfg.workers,
             collate_fn=self.task.collate,
             drop_last=True,
-            persistent_workers=cfg.workers > 0,
+            persistent_workers=False,  # workers must see set_epoch: each epoch re-creates them
         )
         if len(loader) == 0:
             raise StackgraspError(

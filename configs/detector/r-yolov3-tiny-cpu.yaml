@@ -1,0 +1,66 @@
+# CPU-practical R-YOLOv3: what we train on this 2-core CPU (the long run uses one core).
+# Same method as r-yolov3.yaml (angle output, top-layer-only labels, top-layer AP50 for the best
+# epoch), lighter network and a from-scratch optimisation:
+# - yolov3-tiny body (2 scales, strides 32/16, 6 anchors) at half width (2.2M parameters instead
+#   of 61.6M) and 320 px input: ~22 train img/s on one core with bf16 autocast versus ~5.5 img/s at
+#   full width / 416 (measured). At 320 px the sim objects are >= ~7 px across (10th percentile of
+#   the short side ~10 px), enough for stride-16 cells.
+# - k-means anchors on the training targets (6, at 320 px): the tiny cfg's anchors are for COCO.
+# - No pretrained backbone exists here (DESIGN.md section 7), so the paper's Adam 1e-4 with x0.9
+#   per epoch (lr down to 0.2 % by epoch 60) is too timid: AdamW 1e-3 with 2 warm-up epochs and a
+#   cosine decay over 80 epochs, weight decay 5e-4 and an EMA of the weights, as from-scratch
+#   detectors are usually trained.
+# - Scattered stacking with 2 fresh pasted copies per stacked image and epoch (the paper makes 5
+#   once; new pastes every epoch give more variety for less time per epoch), plus flips, any
+#   rotation (the camera looks straight down) and mild colour jitter (sim-to-real).
+name: r-yolov3-tiny
+model:
+  width: 0.5
+  input_size: 320
+  pre_nms_top_k: 300
+anchors: kmeans
+pretrained: null
+eval_labels: top
+eval_conf_threshold: 0.005
+eval_score_threshold: 0.5
+eval_batch_size: 16
+data:
+  root: ../shared/data/sim-stacked-1200
+  train_split: train
+  val_split: val
+  labels: top
+  cache: true
+  seed: 0
+  augment:
+    stacking_copies: 2
+    stacking_canvases: stacked
+    stacking_min: 1
+    stacking_max: 4
+    stacking_iou: 0.2
+    stacking_rotate: false
+    stacking_masks: true
+    hflip: 0.5
+    vflip: 0.5
+    rotation: 180
+    scale_min: 0.9
+    scale_max: 1.1
+    shift: 16
+    brightness: 0.2
+    contrast: 0.2
+    saturation: 0.2
+    hue: 5
+train:
+  epochs: 80
+  batch_size: 16
+  optimizer: adamw
+  lr: 1.0e-3
+  weight_decay: 5.0e-4
+  scheduler: cosine
+  warmup_epochs: 2
+  min_lr_ratio: 0.01
+  amp: bf16
+  ema: 0.999
+  grad_clip: 10.0
+  workers: 0
+  threads: 1
+  seed: 0
