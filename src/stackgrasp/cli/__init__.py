@@ -42,8 +42,9 @@ def demo() -> None:
 
 
 def _register() -> None:
-    from stackgrasp.cli import bench, eval as eval_cli, model, predict, train
+    from stackgrasp.cli import bench, data, eval as eval_cli, model, predict, train
 
+    main.add_command(data.data_group)
     main.add_command(train.train_group)
     main.add_command(eval_cli.eval_group)
     main.add_command(predict.predict_group)
@@ -55,6 +56,7 @@ def _register() -> None:
     train.train_group.add_command(detector.train_detector)
     eval_cli.eval_group.add_command(detector.eval_detector)
     predict.predict_group.add_command(detector.predict_detector)
+    data.data_group.add_command(detector.anchors_cmd)
 
 
 _register()

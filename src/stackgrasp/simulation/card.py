@@ -4,6 +4,10 @@ Splits are scene-wise, stratified by scene kind (so train and validation keep th
 200:200:800 mix), 80/20 by default as in the paper: ``splits/train.txt`` and
 ``splits/val.txt`` list file stems, one a line. Augment only training images (validating on
 augmented data inflates scores; DESIGN.md section 7).
+
+:func:`dataset_statistics` counts a dataset (JSON-ready), :func:`format_statistics` prints
+those counts as plain-text tables, and :func:`occlusion_agreement` compares the visual
+top-layer flag with the contact-based "nothing rests on it" test.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import numpy as np
 
 from stackgrasp.errors import MissingFileError
 
-__all__ = ["dataset_statistics", "write_dataset_card", "write_splits"]
+__all__ = ["dataset_statistics", "format_statistics", "occlusion_agreement", "write_dataset_card", "write_splits"]
 
 
 def _records(root: Path) -> list[dict[str, Any]]:
@@ -56,28 +60,187 @@ def write_splits(dataset_dir: str | Path, val_fraction: float = 0.2, seed: int =
     return splits
 
 
+def _agreement(recs: list[dict[str, Any]]) -> dict[str, Any]:
+    """:func:`occlusion_agreement` on loaded scene records."""
+    counts = Counter()  # (kind, visual top, contact free)
+    for r in recs:
+        objs = r.get("objects", [])
+        if not objs or any("rests_on" not in o for o in objs):
+            continue  # a record without the support graph
+        ids = [o.get("instance_id", k + 1) for k, o in enumerate(objs)]
+        supporting = {i for o in objs for i in o["rests_on"] if i != 0}
+        for o, i in zip(objs, ids):
+            counts[(r.get("kind", "?"), bool(o["top_layer"]), i not in supporting)] += 1
+
+    def summary(sel: dict[tuple[bool, bool], int]) -> dict[str, Any]:
+        n = sum(sel.values())
+        agree = sel.get((True, True), 0) + sel.get((False, False), 0)
+        return {
+            "objects": n,
+            "agree": agree,
+            "agreement": agree / n if n else None,
+            "top_and_free": sel.get((True, True), 0),
+            "top_but_supporting": sel.get((True, False), 0),
+            "occluded_but_free": sel.get((False, True), 0),
+            "occluded_and_supporting": sel.get((False, False), 0),
+        }
+
+    def select(pred) -> dict[tuple[bool, bool], int]:
+        out: Counter = Counter()
+        for (kind, top, free), n in counts.items():
+            if pred(kind):
+                out[(top, free)] += n
+        return out
+
+    result = summary(select(lambda k: True))
+    result["multi_object"] = summary(select(lambda k: k != "single"))
+    order = {k: i for i, k in enumerate(("single", "scattered", "stacked"))}
+    kinds = sorted({k for k, _, _ in counts}, key=lambda k: (order.get(k, 9), k))
+    result["per_kind"] = {kind: summary(select(lambda k, kind=kind: k == kind)) for kind in kinds}
+    return result
+
+
+def occlusion_agreement(dataset_dir: str | Path) -> dict[str, Any]:
+    """How often the visual top-layer flag agrees with the contact test "nothing rests on it".
+
+    The visual flag (``top_layer``: visible ratio >= threshold) is what the labels use; the
+    contact test calls an object free when no other object's ``rests_on`` names it. They
+    differ where an object overhangs another without touching it (occluded but free) or where
+    a neighbour leans on an object's side without hiding it (top layer but supporting).
+
+    Returns:
+        ``objects``, ``agree``, ``agreement`` (share, ``None`` without objects), the four cells
+        ``top_and_free``, ``top_but_supporting``, ``occluded_but_free``,
+        ``occluded_and_supporting``; the same for ``multi_object`` scenes (all but single)
+        and ``per_kind``. Records without a support graph are left out.
+
+    Raises:
+        MissingFileError: if the folder has no scene records.
+    """
+    return _agreement(_records(Path(dataset_dir)))
+
+
 def dataset_statistics(dataset_dir: str | Path) -> dict[str, Any]:
-    """Counts of a simulated dataset: scenes per kind, objects and top-layer objects per class, visibility."""
-    recs = _records(Path(dataset_dir))
+    """Counts of a simulated dataset: scenes per kind and pile size, objects (top layer / occluded) per class, visibility."""
+    root = Path(dataset_dir)
+    recs = _records(root)
     kinds = Counter(r["kind"] for r in recs)
     objects = [o for r in recs for o in r["objects"]]
     per_class = Counter(o["category"] for o in objects)
     top_class = Counter(o["category"] for o in objects if o["top_layer"])
+    hidden_class = Counter(o["category"] for o in objects if not o["labelled"])
     ratios = np.array([o["visible_ratio"] for o in objects]) if objects else np.zeros(0)
     grasps = [g for o in objects for g in o.get("grasps", [])]
+    by_kind_size: dict[str, Counter] = {}
+    for r in recs:
+        by_kind_size.setdefault(r["kind"], Counter())[r["n_objects"]] += 1
+    kind_order = {k: i for i, k in enumerate(("single", "scattered", "stacked"))}
+    meta_path = root / "dataset.json"
+    try:
+        classes = list(json.loads(meta_path.read_text()).get("classes", [])) if meta_path.is_file() else []
+    except ValueError:
+        classes = []
+    splits = {}
+    for name in ("train", "val"):
+        f = root / "splits" / f"{name}.txt"
+        if f.is_file():
+            splits[name] = len(f.read_text().split())
     return {
         "scenes": len(recs),
         "kinds": dict(sorted(kinds.items())),
+        "scenes_per_kind_and_size": {
+            k: dict(sorted(c.items())) for k, c in sorted(by_kind_size.items(), key=lambda kv: (kind_order.get(kv[0], 9), kv[0]))
+        },
+        "classes": classes,
         "objects": len(objects),
         "top_layer": int(sum(o["top_layer"] for o in objects)),
+        "occluded": int(sum(not o["top_layer"] for o in objects)),
         "per_class": dict(sorted(per_class.items())),
         "top_layer_per_class": dict(sorted(top_class.items())),
+        "occluded_per_class": {c: n - top_class.get(c, 0) for c, n in sorted(per_class.items())},
+        "unlabelled_per_class": dict(sorted(hidden_class.items())),
         "objects_per_scene": dict(sorted(Counter(r["n_objects"] for r in recs).items())),
         "visible_ratio_quartiles": [float(q) for q in np.quantile(ratios, [0.25, 0.5, 0.75])] if ratios.size else [],
         "unlabelled_hidden": int(sum(not o["labelled"] for o in objects)),
         "grasp_trials": len(grasps),
         "grasp_successes": int(sum(g["success"] for g in grasps)),
+        "occlusion_agreement": _agreement(recs),
+        "splits": splits,
     }
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> str:
+    """Plain aligned text table: first column left-aligned, the others right-aligned."""
+    cells = [[str(c) for c in r] for r in [header, *rows]]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+
+    def line(r: list[str]) -> str:
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))).rstrip()
+
+    return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths), *(line(r) for r in cells[1:])])
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def format_statistics(stats: dict[str, Any]) -> str:
+    """The counts of :func:`dataset_statistics` as plain-text tables (for a terminal or a log).
+
+    Scenes per kind and pile size (objects per scene), objects per class (top layer /
+    occluded / hidden without a box), visible-ratio quartiles, the visual-vs-contact
+    agreement, splits and grasp trials.
+    """
+    lines = [
+        (
+            f"{stats['scenes']} scenes, {stats['objects']} objects: {stats['top_layer']} top layer, "
+            f"{stats.get('occluded', stats['objects'] - stats['top_layer'])} occluded "
+            f"({stats['unlabelled_hidden']} of them hidden, no box)"
+        ),
+        "",
+    ]
+    per = stats.get("scenes_per_kind_and_size") or {}
+    sizes = sorted({int(n) for c in per.values() for n in c})
+    if per:
+        rows = []
+        for kind, c in per.items():
+            c = {int(n): v for n, v in c.items()}
+            rows.append([kind, *(c.get(n, "") for n in sizes), sum(c.values())])
+        col_tot = [sum({int(n): v for n, v in c.items()}.get(s, 0) for c in per.values()) for s in sizes]
+        rows.append(["total", *col_tot, stats["scenes"]])
+        lines += ["scenes per kind and pile size (objects per scene):", _table(["kind", *map(str, sizes), "total"], rows), ""]
+    hidden = stats.get("unlabelled_per_class", {})
+    names = list(stats.get("classes") or []) + [c for c in stats["per_class"] if c not in (stats.get("classes") or [])]
+    rows = []
+    for c in names:
+        n = stats["per_class"].get(c, 0)
+        top = stats["top_layer_per_class"].get(c, 0)
+        rows.append([c, n, top, n - top, hidden.get(c, 0)])
+    rows.append(["total", stats["objects"], stats["top_layer"], stats["objects"] - stats["top_layer"], stats["unlabelled_hidden"]])
+    lines += ["objects per class:", _table(["class", "objects", "top layer", "occluded", "no box"], rows), ""]
+    q = stats.get("visible_ratio_quartiles") or []
+    if q:
+        lines.append("visible ratio quartiles (25/50/75%): " + " / ".join(f"{v:.3f}" for v in q))
+    agr = stats.get("occlusion_agreement")
+    if agr and agr.get("objects"):
+        multi = agr.get("multi_object", {})
+        lines.append(
+            f"visual top layer vs contact test (nothing rests on it): agree on {_pct(agr['agreement'])} of objects, "
+            f"{_pct(multi.get('agreement'))} in multi-object scenes"
+        )
+        lines.append(
+            f"  disagreements: {agr['top_but_supporting']} top layer but something rests on it, "
+            f"{agr['occluded_but_free']} occluded but nothing rests on it"
+        )
+    sp = stats.get("splits") or {}
+    if sp:
+        lines.append(f"splits: {sp.get('train', 0)} train / {sp.get('val', 0)} val scenes (splits/*.txt)")
+    if stats.get("grasp_trials"):
+        lines.append(
+            f"grasp trials: {stats['grasp_trials']}, {stats['grasp_successes']} successful "
+            f"({_pct(stats['grasp_successes'] / stats['grasp_trials'])})"
+        )
+    return "\n".join(lines).rstrip() + "\n"
 
 
 def write_dataset_card(dataset_dir: str | Path) -> Path:
