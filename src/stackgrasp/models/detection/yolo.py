@@ -13,14 +13,14 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 from os import PathLike
-from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stackgrasp.errors import MissingFileError, StackgraspError
+from stackgrasp.errors import StackgraspError
+from stackgrasp.models.checkpoint import load_weights, read_checkpoint, storage_state_dict
 from stackgrasp.models.detection.anchors import (
     YOLOV3_ANCHORS,
     YOLOV3_MASKS,
@@ -400,36 +400,20 @@ CHECKPOINT_KIND = "stackgrasp.object_detector"
 
 def checkpoint_payload(model: YOLOv3, half: bool = False, **extra: Any) -> dict[str, Any]:
     """A checkpoint dict: weights (optionally fp16) + full model config + class names + ``extra``."""
-    state = {k: (v.half() if half and v.is_floating_point() else v).clone() for k, v in model.state_dict().items()}
     return {
         "kind": CHECKPOINT_KIND,
         "format_version": 1,
         "model_config": asdict(model.config),
         "class_names": model.class_names,
-        "state_dict": state,
+        "state_dict": storage_state_dict(model, half),
         **extra,
     }
 
 
 def load_yolo_model(path: str | PathLike[str], map_location: str | torch.device = "cpu") -> YOLOv3:
     """Rebuild a detector from a checkpoint file alone (``--weights``), in eval mode."""
-    path = Path(path)
-    if not path.is_file():
-        raise MissingFileError(f"weights file not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # noqa: BLE001
-        raise StackgraspError(f"{path}: not a readable checkpoint ({err})") from err
-    if not isinstance(ckpt, dict) or ckpt.get("kind") != CHECKPOINT_KIND:
-        kind = ckpt.get("kind") if isinstance(ckpt, dict) else None
-        raise StackgraspError(f"{path}: not a stackgrasp object-detector checkpoint (kind={kind!r})")
+    ckpt = read_checkpoint(path, CHECKPOINT_KIND, "object-detector", map_location)
     cfg = YOLOModelConfig.from_dict(ckpt["model_config"])
     if cfg.class_names is None and ckpt.get("class_names"):
         cfg.class_names = list(ckpt["class_names"])
-    model = YOLOv3(cfg)
-    state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as err:
-        raise StackgraspError(f"{path}: weights do not fit the stored config ({err})") from err
-    return model.eval()
+    return load_weights(YOLOv3(cfg), ckpt, path)

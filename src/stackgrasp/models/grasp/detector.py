@@ -10,13 +10,13 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 from os import PathLike
-from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-from stackgrasp.errors import MissingFileError, StackgraspError
+from stackgrasp.errors import StackgraspError
+from stackgrasp.models.checkpoint import load_weights, read_checkpoint, storage_state_dict
 from stackgrasp.models.backbones import build_backbone
 from stackgrasp.models.grasp.anchors import OrientedAnchorGenerator
 from stackgrasp.models.grasp.box_coder import GraspBoxCoder
@@ -161,38 +161,20 @@ CHECKPOINT_KIND = "stackgrasp.grasp_detector"
 
 def checkpoint_payload(model: GraspDetector, half: bool = False, **extra: Any) -> dict[str, Any]:
     """A checkpoint dict: weights (optionally fp16) + full model config + anchors + ``extra``."""
-    # anchors are geometry (pixels), not weights: fp16 would round them (37.123 -> 37.125)
-    state = {
-        k: (v.half() if half and v.is_floating_point() and not k.startswith("anchor_generator.") else v).clone()
-        for k, v in model.state_dict().items()
-    }
     return {
         "kind": CHECKPOINT_KIND,
         "format_version": 1,
         "model_config": asdict(model.config),
         "anchor_sizes": model.anchor_generator.sizes.tolist(),
-        "state_dict": state,
+        # anchors are geometry (pixels), not weights: fp16 would round them (37.123 -> 37.125)
+        "state_dict": storage_state_dict(model, half, keep_fp32=("anchor_generator.",)),
         **extra,
     }
 
 
 def load_grasp_model(path: str | PathLike[str], map_location: str | torch.device = "cpu") -> GraspDetector:
     """Rebuild a grasp detector from a checkpoint file alone (``--weights``), in eval mode."""
-    path = Path(path)
-    if not path.is_file():
-        raise MissingFileError(f"weights file not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # noqa: BLE001
-        raise StackgraspError(f"{path}: not a readable checkpoint ({err})") from err
-    if not isinstance(ckpt, dict) or ckpt.get("kind") != CHECKPOINT_KIND:
-        raise StackgraspError(f"{path}: not a stackgrasp grasp-detector checkpoint (kind={ckpt.get('kind') if isinstance(ckpt, dict) else None!r})")
+    ckpt = read_checkpoint(path, CHECKPOINT_KIND, "grasp-detector", map_location)
     cfg = GraspModelConfig.from_dict(ckpt["model_config"])
     cfg.anchor_sizes = ckpt["anchor_sizes"]
-    model = GraspDetector(cfg)
-    state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as err:
-        raise StackgraspError(f"{path}: weights do not fit the stored config ({err})") from err
-    return model.eval()
+    return load_weights(GraspDetector(cfg), ckpt, path)

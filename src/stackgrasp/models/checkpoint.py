@@ -1,0 +1,47 @@
+"""Checkpoint files shared by both stages: weights (optionally fp16) + config, read back with checks."""
+
+from __future__ import annotations
+
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from stackgrasp.errors import MissingFileError, StackgraspError
+
+
+def storage_state_dict(model: nn.Module, half: bool = False, keep_fp32: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
+    """A copy of ``model``'s state; floating tensors in fp16 when ``half``, except keys
+    starting with one of ``keep_fp32`` (geometry such as anchors, which fp16 would round)."""
+    return {
+        k: (v.half() if half and v.is_floating_point() and not k.startswith(keep_fp32) else v).clone()
+        for k, v in model.state_dict().items()
+    }
+
+
+def read_checkpoint(path: str | PathLike[str], kind: str, what: str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load a checkpoint dict of ``kind`` (e.g. ``stackgrasp.grasp_detector``); clear errors
+    for a missing file, an unreadable one, or one of another kind (``what`` names it)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingFileError(f"weights file not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unpickling failure means "not a checkpoint"
+        raise StackgraspError(f"{path}: not a readable checkpoint ({err})") from err
+    found = ckpt.get("kind") if isinstance(ckpt, dict) else None
+    if found != kind:
+        raise StackgraspError(f"{path}: not a stackgrasp {what} checkpoint (kind={found!r})")
+    return ckpt
+
+
+def load_weights(model: nn.Module, ckpt: dict[str, Any], path: str | PathLike[str]) -> nn.Module:
+    """Load ``ckpt['state_dict']`` (fp16 or fp32) into ``model``; returns it in eval mode."""
+    state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        raise StackgraspError(f"{path}: weights do not fit the stored config ({err})") from err
+    return model.eval()
