@@ -98,3 +98,21 @@ def test_splits_are_stratified_and_card_is_written(tmp_path):
         write_splits(root, val_fraction=1.0)
     with pytest.raises(MissingFileError):
         write_splits(tmp_path / "empty")
+
+
+def test_augmenting_a_split_cuts_objects_from_that_split_only(tmp_path):
+    """No pixels of held-out images may leak into augmented training images."""
+    (tmp_path / "images").mkdir()
+    (tmp_path / "labelTxt").mkdir()
+    for stem, cls, colour in (("train0", "knife", (0, 0, 255)), ("val0", "mouse", (0, 255, 0))):
+        img = np.zeros((120, 120, 3), np.uint8)
+        cv2.rectangle(img, (30, 50), (90, 70), colour, -1)
+        cv2.imwrite(str(tmp_path / "images" / f"{stem}.png"), img)
+        write_dota_labels(tmp_path / "labelTxt" / f"{stem}.txt", np.array([[60.0, 60.0, 60.0, 20.0, 0.0]]), [cls], [False])
+    made = augment_scattered_stacking(tmp_path, tmp_path / "aug", seed=0, config=AugmentConfig(per_image=4, use_masks=False), stems=["train0"])
+    assert len(made) == 4
+    classes = {c for stem in made for c in read_dota_labels(tmp_path / "aug" / "labelTxt" / f"{stem}.txt").classes}
+    assert classes == {"knife"}
+    for stem in made:
+        im = cv2.imread(str(tmp_path / "aug" / "images" / f"{stem}.png"))
+        assert not (im[..., 1] > 200).any()  # no green (val) pixel pasted in

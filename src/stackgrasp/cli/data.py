@@ -228,7 +228,7 @@ def simulate_cmd(
               help="Cut objects along their instance masks where SRC has them (simulated sets), else along their boxes.")
 @click.option("--rotate/--no-rotate", default=False, show_default=True, help="Rotate pasted objects at random (the paper only moves them).")
 @click.option("--split", "split_name", default=None,
-              help="Only augment the images listed in SRC/splits/NAME.txt (e.g. train); objects are cut from all images.")
+              help="Only augment the images listed in SRC/splits/NAME.txt (e.g. train); objects are cut from those images only (no validation pixels leak in).")
 def augment_cmd(
     src: Path, out_dir: Path, per_image: int, seed: int, iou_threshold: float, min_objects: int, max_objects: int,
     masks: bool, rotate: bool, split_name: str | None,

@@ -147,7 +147,9 @@ def augment_scattered_stacking(
             ``masks/`` + ``scenes/`` of a simulated set).
         out_dir: gets ``images/<id>_aug<k>.png`` and ``labelTxt/<id>_aug<k>.txt``.
         seed: the output depends only on it and the inputs.
-        stems: canvases to augment (default: all labelled images; cut objects come from all).
+        stems: canvases to augment (default: all labelled images). Cut objects come from the
+            same images only, so augmenting a training split never borrows pixels from
+            validation images.
     """
     import cv2
 
@@ -163,11 +165,13 @@ def augment_scattered_stacking(
     images: dict[str, np.ndarray] = {}
     labels = {}
     pool: list[tuple[str, int]] = []  # (stem, label index) of top-layer objects
+    cut_from = None if stems is None else set(stems)
     for lf in label_files:
         stem = lf.stem
         lab = read_dota_labels(lf)
         labels[stem] = lab
-        pool += [(stem, k) for k in range(len(lab)) if not lab.difficult[k]]
+        if cut_from is None or stem in cut_from:
+            pool += [(stem, k) for k in range(len(lab)) if not lab.difficult[k]]
     if not pool:
         raise MissingFileError(f"{root}: no top-layer (difficult 0) objects to cut")
 
