@@ -65,6 +65,19 @@ def test_train_writes_checkpoints_and_results(tiny_cornell, tmp_path):
     ckpt = torch.load(out / "best.pt", weights_only=False)
     assert ckpt["split"]["val_ids"] and ckpt["task_config"]["data"]["root"] == str(tiny_cornell)
 
+    # shipping copy: no training state, fp16 weights, same predictions to fp16 precision
+    from stackgrasp.models.checkpoint import export_checkpoint
+
+    export_checkpoint(out / "last.pt", tmp_path / "ship.pt", half=True)
+    shipped = torch.load(tmp_path / "ship.pt", weights_only=True)
+    assert "train_state" not in shipped
+    assert shipped["state_dict"]["head.out.weight"].dtype == torch.float16
+    assert (tmp_path / "ship.pt").stat().st_size < 0.6 * (out / "last.pt").stat().st_size
+    a, b = load_grasp_model(out / "last.pt"), load_grasp_model(tmp_path / "ship.pt")
+    assert a.config.anchor_sizes == b.config.anchor_sizes
+    x = torch.rand(1, 3, 64, 64)
+    torch.testing.assert_close(b.raw_forward(x), a.raw_forward(x), atol=2e-2, rtol=2e-2)
+
 
 def test_ctrl_c_then_resume_equals_uninterrupted_run(tiny_cornell, tmp_path):
     run(tiny_cornell, tmp_path / "straight", "train.epochs=2")

@@ -25,7 +25,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
 from stackgrasp.errors import StackgraspError
-from stackgrasp.utils.io import write_json_atomic
+from stackgrasp.utils.io import torch_save_atomic, write_json_atomic
 
 
 @dataclass
@@ -76,16 +76,6 @@ class TrainTask(Protocol):
     def describe(self) -> dict[str, Any]:
         """The task's full config (stored in checkpoints)."""
         ...
-
-
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 class ModelEMA:
@@ -276,7 +266,7 @@ class Trainer:
                     record.update({f"val_{k}": v for k, v in metrics.items()}, val_seconds=time.perf_counter() - t1)
                     if metrics["fitness"] > best:
                         best = metrics["fitness"]
-                        _atomic_torch_save(
+                        torch_save_atomic(
                             {**self.task.checkpoint(eval_model), "epoch": epoch + 1, "metrics": metrics, "task_config": self.task.describe()},
                             self.out_dir / "best.pt",
                         )
@@ -326,4 +316,4 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "train_config": asdict(self.cfg),
         }
-        _atomic_torch_save(payload, self.out_dir / "last.pt")
+        torch_save_atomic(payload, self.out_dir / "last.pt")

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from stackgrasp.errors import MissingFileError, StackgraspError
+from stackgrasp.utils.io import torch_save_atomic
 
 
 def storage_state_dict(model: nn.Module, half: bool = False, keep_fp32: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
@@ -45,3 +46,25 @@ def load_weights(model: nn.Module, ckpt: dict[str, Any], path: str | PathLike[st
     except RuntimeError as err:
         raise StackgraspError(f"{path}: weights do not fit the stored config ({err})") from err
     return model.eval()
+
+
+def export_checkpoint(src: str | PathLike[str], dst: str | PathLike[str], half: bool = True) -> dict[str, Any]:
+    """Copy a checkpoint of either stage without its training state, weights in fp16 when
+    ``half`` (geometry buffers such as anchors stay fp32); written atomically. Returns the
+    exported dict."""
+    src = Path(src)
+    if not src.is_file():
+        raise MissingFileError(f"weights file not found: {src}")
+    try:
+        ckpt = torch.load(src, map_location="cpu", weights_only=False)
+    except Exception as err:  # noqa: BLE001
+        raise StackgraspError(f"{src}: not a readable checkpoint ({err})") from err
+    if not isinstance(ckpt, dict) or not str(ckpt.get("kind", "")).startswith("stackgrasp."):
+        raise StackgraspError(f"{src}: not a stackgrasp checkpoint")
+    out = {k: v for k, v in ckpt.items() if k != "train_state"}
+    if half:
+        out["state_dict"] = {
+            k: (v.half() if v.is_floating_point() and "anchor" not in k else v) for k, v in ckpt["state_dict"].items()
+        }
+    torch_save_atomic(out, dst)
+    return out

@@ -54,3 +54,11 @@ def write_bytes_atomic(path: str | PathLike[str], data: bytes) -> None:
 def write_json_atomic(path: str | PathLike[str], obj: Any, indent: int = 2) -> None:
     """Write ``obj`` as JSON to ``path`` atomically."""
     write_text_atomic(path, json.dumps(obj, indent=indent, sort_keys=False) + "\n")
+
+
+def torch_save_atomic(obj: Any, path: str | PathLike[str]) -> None:
+    """``torch.save`` to ``path`` atomically."""
+    import torch
+
+    with atomic_open(path, "wb") as f:
+        torch.save(obj, f)
