@@ -25,7 +25,7 @@ eval_conf_threshold: 0.005
 eval_score_threshold: 0.5
 eval_batch_size: 16
 data:
-  root: ../shared/data/sim-stacked-1200
+  root: data/sim  # made by: stackgrasp data simulate --out data/sim
   train_split: train
   val_split: val
   labels: top

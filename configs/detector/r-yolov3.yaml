@@ -12,7 +12,7 @@ eval_conf_threshold: 0.005
 eval_score_threshold: 0.5
 eval_batch_size: 8
 data:
-  root: ../shared/data/sim-stacked-1200   # a `simulate_dataset` folder (images/, labelTxt/, splits/)
+  root: data/sim  # made by: stackgrasp data simulate --out data/sim (images/, labelTxt/, splits/)
   train_split: train
   val_split: val
   labels: top
