@@ -99,3 +99,15 @@ def test_impossible_constraints_fail_clearly():
     cfg = SceneConfig(workspace_half=0.05, max_attempts=1)
     with pytest.raises(SceneGenerationError, match="scattered"):
         make_scene("scattered", np.random.default_rng(0), cfg, n_objects=8)
+
+
+def test_small_pile_that_settled_side_by_side_is_rebuilt_narrower():
+    """Scene 568 of the default seed-0 set (2 objects, stacked) used to fail all 5 attempts,
+    stopping a 1200-scene run; retries now use a narrower drop box."""
+    from stackgrasp.simulation.dataset import simulate_scene
+
+    scene = simulate_scene(568, seed=0)
+    objects = scene.record["objects"]
+    assert scene.kind == "stacked" and len(objects) == 2
+    ids = {o["instance_id"] for o in objects}
+    assert any(set(o["rests_on"]) & ids for o in objects)  # one object really rests on the other

@@ -81,7 +81,7 @@ class SceneConfig:
     color_jitter: float = 0.05
     scatter_margin: float = 0.01
     max_replacements: int = 16
-    max_attempts: int = 5
+    max_attempts: int = 12
 
     def __post_init__(self) -> None:
         if not (1 <= self.min_objects <= self.max_objects <= len(CATALOGUE)):
@@ -396,13 +396,17 @@ def _scatter(world: PileWorld, specs: list[ObjectSpec], rng: np.random.Generator
         _scatter_one_more(world, spec, app, rng)
 
 
-def _pile(world: PileWorld, specs: list[ObjectSpec], rng: np.random.Generator) -> tuple[tuple[float, float], float]:
-    """Drop objects one by one into a temporary box, remove it, and return the box (centre, side)."""
+def _pile(world: PileWorld, specs: list[ObjectSpec], rng: np.random.Generator, attempt: int = 0) -> tuple[tuple[float, float], float]:
+    """Drop objects one by one into a temporary box, remove it, and return the box (centre, side).
+
+    Each retry (``attempt`` > 0) uses a box 20 % narrower than the last, so small piles that
+    settled side by side get stacked (down to half the longest object).
+    """
     cfg = world.config
     longest = max(float(np.max(s.extents())) for s in specs) * (1 + cfg.scale_jitter)
     lo = max(cfg.box_side[0], longest * 0.75)
     hi = max(lo, cfg.box_side[1])
-    side = float(rng.uniform(lo, hi))
+    side = max(float(rng.uniform(lo, hi)) * 0.8**attempt, 0.5 * longest)
     room = max(cfg.workspace_half - side / 2 - 0.02, 0.0)
     centre = (float(rng.uniform(-room, room)), float(rng.uniform(-room, room)))
     world.add_box(centre, side)
@@ -492,12 +496,12 @@ def make_scene(
             raise ValueError(f"make_scene: n_objects must be in 1..{len(CATALOGUE)}, got {n}")
     table_rgb = tuple(float(c) for c in np.clip(np.array([0.62, 0.6, 0.56]) * rng.uniform(0.85, 1.15) + rng.uniform(-0.025, 0.025, 3), 0, 1))
     last_error: Exception | None = None
-    for _attempt in range(cfg.max_attempts):
+    for attempt in range(cfg.max_attempts):
         world = PileWorld(cfg, table_rgb)
         try:
             specs = _choose_specs(rng, n)
             if kind == "stacked":
-                centre, side = _pile(world, specs, rng)
+                centre, side = _pile(world, specs, rng, attempt)
                 _replace_escaped(world, rng, centre, side, stacked=True)
                 sup = world.supports()
                 bodies = {o.body for o in world.objects}
