@@ -1,0 +1,42 @@
+# CPU-practical G-ResNet on ../shared/data/cornell-rgd-224 (224x224 R,G,D pngs, image-wise 80/20 split).
+# Backbone: ResNet18 without its last stage, trained from scratch; the 224 px images are upsampled to
+# 320 px (stride 16 -> 20x20 cells, 11 source px apart) for finer grasp centres.
+name: g-resnet18
+model:
+  feature_stride: 16
+  input_size: 320
+  head_channels: 256
+  channels: rgd
+  depth_in_blue: true
+  crop_size: null
+  pre_nms_top_k: 100
+anchors: kmeans
+data:
+  root: ../shared/data/cornell-rgd-224
+  split: image
+  val_fraction: 0.2
+  seed: 0
+  augment:
+    shift_min: 0
+    shift_max: 28
+    rotation: 180
+    scale_min: 0.9
+    scale_max: 1.1
+    hflip: 0.5
+    vflip: 0.0
+    brightness: 0.2
+    contrast: 0.2
+    saturation: 0.1
+    depth_noise: 0.01
+train:
+  epochs: 150
+  batch_size: 16
+  optimizer: adamw
+  lr: 0.001
+  weight_decay: 0.0005
+  scheduler: cosine
+  warmup_epochs: 3
+  amp: bf16
+  ema: 0.998
+  grad_clip: 10.0
+  seed: 0
