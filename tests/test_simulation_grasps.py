@@ -62,3 +62,24 @@ def test_candidates_and_labels_on_a_single_object(pencil_world):
     assert len(grasps) == 3 and sum(g.success for g in grasps) >= 2
     assert np.allclose(world.pose(obj)[0], before)  # the scene is restored after the trials
     assert pb.getNumBodies(physicsClientId=world.client) == 2  # table + pencil: the gripper is gone
+
+
+def test_labels_judge_the_object_alone_unless_asked_for_the_pile():
+    """With a mouse right beside a pencil, grasps across the pencil are valid for the pencil
+    alone (the issue's labels) but fail in the pile, where a finger lands on the mouse."""
+    with PileWorld() as world:
+        pencil = get_spec("pen_pencil_hb")
+        obj = world.place_flat(pencil, nominal_appearance(pencil), (0.0, 0.0), 0.0)
+        mouse = get_spec("mouse_wired_black")
+        world.place_flat(mouse, nominal_appearance(mouse), (0.0, 0.036), 0.0)
+        world.settle(0.5)
+        cam = SimCamera(world.client, d415_intrinsics(), top_down_pose(0.6))
+        frame = cam.render()
+        labels = [lab for lab in label_objects(world, cam, frame.seg) if lab.body == obj.body]
+        cfg = dict(trials_per_object=4, across_fraction=1.0, angle_jitter_deg=1.0)
+        alone = label_grasps(world, cam, frame.seg, frame.depth, labels, np.random.default_rng(0), GraspConfig(**cfg))
+        pile = label_grasps(world, cam, frame.seg, frame.depth, labels, np.random.default_rng(0), GraspConfig(alone=False, **cfg))
+        assert sum(g.success for g in alone) >= 3 and not any(g.touched_others for g in alone)
+        assert sum(g.success for g in pile) < sum(g.success for g in alone)
+        assert all(g.touched_others for g in pile)
+        assert world.pose(obj)[0][2] < 0.02  # restored: the pencil still lies on the table

@@ -129,13 +129,15 @@ def data_group() -> None:
 @click.option("--grasps/--no-grasps", default=False, show_default=True,
               help="Try grasps on the top-layer objects with the simulated gripper (needed by export-grasps; ~0.15 s per trial).")
 @click.option("--grasp-trials", type=int, default=None, help="Grasp trials per top-layer object (with --grasps).  [default: 12]")
+@click.option("--grasp-mode", type=click.Choice(["alone", "pile"]), default="alone", show_default=True,
+              help="Try each grasp on the object alone (validity) or in the pile (neighbours can block the fingers).")
 @click.option("--val-fraction", type=float, default=0.2, show_default=True,
               help="Share of scenes (per kind) in splits/val.txt; the split is seeded with --seed.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar (stderr).")
 def simulate_cmd(
     out_dir: Path, scenes: int | None, kinds_text: str | None, seed: int, workers: int, min_objects: int,
     max_objects: int, top_layer_threshold: float, depth_noise: bool, light_jitter: bool, float_depth: bool,
-    grasps: bool, grasp_trials: int | None, val_fraction: float, progress: bool,
+    grasps: bool, grasp_trials: int | None, grasp_mode: str, val_fraction: float, progress: bool,
 ) -> None:
     """Simulate stacked-pile scenes into OUT (images, depth, masks, DOTA labels, scene records).
 
@@ -186,7 +188,7 @@ def simulate_cmd(
         depth_noise=depth_noise, light_jitter=light_jitter, top_layer_threshold=top_layer_threshold,
         save_float_depth=float_depth,
     )
-    grasp_config = GraspConfig(trials_per_object=grasp_trials or 12) if grasps else None
+    grasp_config = GraspConfig(trials_per_object=grasp_trials or 12, alone=grasp_mode == "alone") if grasps else None
 
     t0 = time.perf_counter()
     summary = simulate_dataset(

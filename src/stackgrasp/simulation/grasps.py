@@ -46,6 +46,10 @@ class GraspConfig:
         min_bite: the fingertips go at least this far below the object's top, even when the
             depth image shows neighbours that high under the pads (they are then pushed).
         gripper: gripper geometry and motion.
+        alone: try each grasp on the object alone (the other objects moved out of the scene,
+            the fingers' stop height taken from the object and the table only): the
+            issue's Jacquard-style validity of a grasp on that object. ``False`` tries it in
+            the pile, so that grasps whose fingers hit neighbours fail (collision-aware labels).
     """
 
     trials_per_object: int = 12
@@ -57,6 +61,7 @@ class GraspConfig:
     min_tcp_height: float = 0.0015
     min_bite: float = 0.008
     gripper: GripperConfig = field(default_factory=GripperConfig)
+    alone: bool = True
 
 
 @dataclass(frozen=True)
@@ -232,13 +237,23 @@ def label_grasps(
     gripper = SimGripper(world.client, cfg.gripper)
     state = pb.saveState(physicsClientId=world.client)
     results: list[GraspLabel] = []
+    table = seg == world.table
+    table_depth = float(np.median(depth[table])) if table.any() else float(np.nanmax(depth))
     try:
         for lab in labels:
             if not lab.top_layer:
                 continue
-            cands = sample_grasp_candidates(seg == lab.body, depth, camera, rng, cfg.trials_per_object, cfg)
+            mask = seg == lab.body
+            seen = np.where(mask, depth, table_depth).astype(depth.dtype) if cfg.alone else depth
+            cands = sample_grasp_candidates(mask, seen, camera, rng, cfg.trials_per_object, cfg)
             for cand in cands:
                 pb.restoreState(stateId=state, physicsClientId=world.client)
+                if cfg.alone:
+                    for k, other in enumerate(world.objects):
+                        if other.body != lab.body:  # far away and below the table: out of reach
+                            pb.resetBasePositionAndOrientation(
+                                other.body, [100.0 + 2.0 * k, 100.0, -50.0], [0, 0, 0, 1], physicsClientId=world.client
+                            )
                 res = gripper.try_grasp(world, lab.body, cand.tcp, cand.yaw, cand.opening)
                 results.append(GraspLabel(lab.instance_id, cand.rect, res.success, res.outcome, res.touched_others))
     finally:
