@@ -50,7 +50,7 @@ class GraspModelConfig:
     reg_weight: float = 10.0
     score_threshold: float = 0.0
     nms_threshold: float = 0.3
-    pre_nms_top_k: int = 300
+    pre_nms_top_k: int = 100  # best anchors decoded and passed to NMS (300 makes NMS ~25x slower)
     max_detections: int = 20
     pixel_mean: list[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
     pixel_std: list[float] = field(default_factory=lambda: [0.25, 0.25, 0.25])

@@ -21,7 +21,7 @@ class GraspPostProcessor:
         box_coder: GraspBoxCoder,
         score_threshold: float = 0.0,
         nms_threshold: float = 0.3,
-        pre_nms_top_k: int = 300,
+        pre_nms_top_k: int = 100,
         max_detections: int = 20,
     ):
         self.box_coder = box_coder
