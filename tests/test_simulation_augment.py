@@ -10,6 +10,7 @@ import pytest
 
 from stackgrasp.data.formats import read_dota_labels, write_dota_labels
 from stackgrasp.errors import MissingFileError
+from stackgrasp.geometry import rbox_to_corners
 from stackgrasp.simulation.augment import AugmentConfig, augment_scattered_stacking, paste_objects
 from stackgrasp.simulation.card import dataset_statistics, write_dataset_card, write_splits
 
@@ -116,3 +117,38 @@ def test_augmenting_a_split_cuts_objects_from_that_split_only(tmp_path):
     for stem in made:
         im = cv2.imread(str(tmp_path / "aug" / "images" / f"{stem}.png"))
         assert not (im[..., 1] > 200).any()  # no green (val) pixel pasted in
+
+
+def test_augmented_images_carry_visible_masks_that_shrink_under_pastes(tmp_path):
+    """A canvas object covered by a pasted one keeps only its visible pixels in masks/."""
+    (tmp_path / "images").mkdir()
+    (tmp_path / "labelTxt").mkdir()
+    img = np.zeros((80, 80, 3), np.uint8)
+    cv2.rectangle(img, (10, 30), (69, 49), (0, 0, 255), -1)  # 60 x 20 px bar in the middle
+    cv2.imwrite(str(tmp_path / "images" / "a.png"), img)
+    write_dota_labels(tmp_path / "labelTxt" / "a.txt", np.array([[39.5, 39.5, 60.0, 20.0, 0.0]]), ["knife"], [False])
+    made = augment_scattered_stacking(
+        tmp_path, tmp_path / "aug", seed=3, config=AugmentConfig(per_image=12, min_paste=2, max_paste=3, iou_threshold=0.2)
+    )
+    full = np.zeros((80, 80), np.uint8)  # the canvas object's mask before any paste (its box, no masks here)
+    cv2.fillPoly(full, [np.round(rbox_to_corners(np.array([39.5, 39.5, 60.0, 20.0, 0.0]))).astype(np.int32)], 1)
+    full_px = int(full.sum())
+    covered = 0
+    for stem in made:
+        lab = read_dota_labels(tmp_path / "aug" / "labelTxt" / f"{stem}.txt")
+        inst = cv2.imread(str(tmp_path / "aug" / "masks" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        rec = json.loads((tmp_path / "aug" / "scenes" / f"{stem}.json").read_text())
+        assert inst.shape == (80, 80) and inst.max() <= len(lab)
+        assert [o["instance_id"] for o in rec["objects"]] == list(range(1, len(lab) + 1))
+        assert [not o["top_layer"] for o in rec["objects"]] == lab.difficult.tolist()
+        last = inst == len(lab)  # the last paste is on top: its whole silhouette is visible
+        assert last.sum() > 0 and not lab.difficult[-1]
+        visible_bar = int((inst == 1).sum())
+        assert visible_bar <= full_px
+        if lab.difficult[0]:
+            covered += 1
+            assert visible_bar < full_px  # the occluded canvas object lost pixels to a paste
+    assert covered >= 1
+    # the augmented folder can be augmented again with exact silhouettes from its masks
+    again = augment_scattered_stacking(tmp_path / "aug", tmp_path / "aug2", seed=0, config=AugmentConfig(per_image=1))
+    assert len(again) == len(made)

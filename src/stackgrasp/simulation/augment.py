@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from stackgrasp.errors import MissingFileError
+from stackgrasp.utils.io import write_bytes_atomic, write_json_atomic
 
 __all__ = ["AugmentConfig", "augment_scattered_stacking", "paste_objects"]
 
@@ -87,8 +88,13 @@ def paste_objects(
     cuts: list[_Cut],
     rng: np.random.Generator,
     config: AugmentConfig,
+    instance_mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
-    """Paste ``cuts`` one after another at random positions; returns image, corners ``(N, 4, 2)``, classes, difficult ``(N,)``."""
+    """Paste ``cuts`` one after another at random positions; returns image, corners ``(N, 4, 2)``, classes, difficult ``(N,)``.
+
+    ``instance_mask`` ``(H, W)`` uint8 (label index + 1 per pixel, 0 = none), when given, is
+    updated in place: a pasted object takes its pixels, so earlier objects' visible masks shrink.
+    """
     from stackgrasp.geometry import corners_to_rbox, normalize_obox, rbox_iou
 
     img = canvas.copy()
@@ -106,6 +112,10 @@ def paste_objects(
         y0 = int(rng.integers(0, H - h + 1))
         region = img[y0 : y0 + h, x0 : x0 + w]
         region[cut.alpha] = cut.patch[cut.alpha]
+        if instance_mask is not None:
+            if len(all_corners) + 1 > 255:
+                raise ValueError("paste_objects: an 8-bit instance mask holds at most 255 objects")
+            instance_mask[y0 : y0 + h, x0 : x0 + w][cut.alpha] = len(all_corners) + 1
         new = cut.corners + [x0, y0]
         if all_corners:
             prev = normalize_obox(corners_to_rbox(np.stack(all_corners)))
@@ -133,6 +143,21 @@ def _load_masks(root: Path, stem: str, n_labels: int) -> list[np.ndarray | None]
     return [m == i for i in ids]
 
 
+def _canvas_instances(root: Path, stem: str, lab, hw: tuple[int, int], use_masks: bool) -> np.ndarray:
+    """``(H, W)`` uint8 label index + 1 of the canvas's objects: their visible masks where the
+    source has them, else their boxes rasterised in label order."""
+    import cv2
+
+    inst = np.zeros(hw, np.uint8)
+    masks = _load_masks(root, stem, len(lab)) if use_masks else None
+    for k in range(len(lab)):
+        if masks is not None and masks[k] is not None:
+            inst[masks[k]] = k + 1
+        else:
+            cv2.fillPoly(inst, [np.round(lab.corners[k]).astype(np.int32)], k + 1)
+    return inst
+
+
 def augment_scattered_stacking(
     src_dir: str | Path,
     out_dir: str | Path,
@@ -145,7 +170,10 @@ def augment_scattered_stacking(
     Args:
         src_dir: folder with ``images/<id>.png`` and ``labelTxt/<id>.txt`` (and optionally
             ``masks/`` + ``scenes/`` of a simulated set).
-        out_dir: gets ``images/<id>_aug<k>.png`` and ``labelTxt/<id>_aug<k>.txt``.
+        out_dir: gets ``images/<id>_aug<k>.png``, ``labelTxt/<id>_aug<k>.txt`` and the visible
+            instance masks ``masks/<id>_aug<k>.png`` (+ ``scenes/<id>_aug<k>.json`` naming
+            them), so an object covered by a later paste keeps only its visible pixels. Where
+            the source has no masks, a canvas object's mask is its box (later labels on top).
         seed: the output depends only on it and the inputs.
         stems: canvases to augment (default: all labelled images). Cut objects come from the
             same images only, so augmenting a training split never borrows pixels from
@@ -207,15 +235,22 @@ def augment_scattered_stacking(
             picks = [pool[int(i)] for i in rng.choice(len(pool), size=min(n, len(pool)), replace=False)]
             cuts = [c for c in (cut(s, k) for s, k in picks) if c is not None]
             lab = labels[stem]
-            img, corners, classes, flags = paste_objects(image(stem), lab.corners, lab.classes, lab.difficult, cuts, rng, cfg)
+            inst = _canvas_instances(root, stem, lab, image(stem).shape[:2], cfg.use_masks)
+            img, corners, classes, flags = paste_objects(image(stem), lab.corners, lab.classes, lab.difficult, cuts, rng, cfg, inst)
             new = f"{stem}_aug{a}"
-            (out / "images").mkdir(parents=True, exist_ok=True)
             ok, buf = cv2.imencode(".png", img)
             if not ok:
                 raise ValueError("augment: OpenCV could not encode a PNG")
-            tmp = out / "images" / f".{new}.png.tmp"
-            tmp.write_bytes(buf.tobytes())
-            tmp.replace(out / "images" / f"{new}.png")
+            write_bytes_atomic(out / "images" / f"{new}.png", buf.tobytes())
             write_dota_labels(out / "labelTxt" / f"{new}.txt", corners, classes, flags)
+            ok, buf = cv2.imencode(".png", inst)
+            if not ok:
+                raise ValueError("augment: OpenCV could not encode a mask PNG")
+            write_bytes_atomic(out / "masks" / f"{new}.png", buf.tobytes())
+            objects = [
+                {"instance_id": k + 1, "category": c, "labelled": True, "top_layer": not bool(f)}
+                for k, (c, f) in enumerate(zip(classes, flags))
+            ]
+            write_json_atomic(out / "scenes" / f"{new}.json", {"format": "stackgrasp.augmented/1", "source": stem, "objects": objects})
             made.append(new)
     return made
