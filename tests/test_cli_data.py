@@ -199,6 +199,13 @@ def test_augment_makes_per_image_outputs_with_readable_labels(sim3, tmp_path):
     train = (out / "splits" / "train.txt").read_text().split()
     result = run("augment", out, "--out", tmp_path / "aug3", "--per-image", "1", "--split", "train")
     assert sorted(p.stem for p in (tmp_path / "aug3" / "labelTxt").glob("*.txt")) == [f"{s}_aug0" for s in train]
+    # --kind: only scenes of that kind are canvases (the paper augments the stacked ones)
+    kinds = {s: json.loads((out / "scenes" / f"{s}.json").read_text())["kind"] for s in ("00000", "00001", "00002")}
+    result = run("augment", out, "--out", tmp_path / "aug4", "--per-image", "1", "--kind", "stacked")
+    assert sorted(p.stem for p in (tmp_path / "aug4" / "labelTxt").glob("*.txt")) == [
+        f"{s}_aug0" for s, k in sorted(kinds.items()) if k == "stacked"
+    ]
+    assert (tmp_path / "aug4" / "masks").is_dir()
 
 
 def test_augment_plain_dota_folder_and_bad_arguments(tmp_path):

@@ -19,6 +19,7 @@ the output.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from pathlib import Path
@@ -231,9 +232,11 @@ def simulate_cmd(
 @click.option("--rotate/--no-rotate", default=False, show_default=True, help="Rotate pasted objects at random (the paper only moves them).")
 @click.option("--split", "split_name", default=None,
               help="Only augment the images listed in SRC/splits/NAME.txt (e.g. train); objects are cut from those images only (no validation pixels leak in).")
+@click.option("--kind", "kind", type=click.Choice(["single", "scattered", "stacked"]), default=None,
+              help="Only use scenes of this kind as canvases (the paper: stacked; 800 x 5 = 4000). Needs SRC/scenes/*.json.")
 def augment_cmd(
     src: Path, out_dir: Path, per_image: int, seed: int, iou_threshold: float, min_objects: int, max_objects: int,
-    masks: bool, rotate: bool, split_name: str | None,
+    masks: bool, rotate: bool, split_name: str | None, kind: str | None,
 ) -> None:
     """Simulated scattered-stacking augmentation (paper 3.2) of the DOTA-layout folder SRC.
 
@@ -261,10 +264,18 @@ def augment_cmd(
         known = set(all_stems)
         missing = [s for s in stems if s not in known]
         _check(not missing, f"{split_file}: {len(missing)} listed images have no label file in {src / 'labelTxt'}, e.g. {missing[:3]}")
+    cut_from = stems
+    if kind is not None:
+        def scene_kind(stem: str) -> str | None:
+            rec = src / "scenes" / f"{stem}.json"
+            return json.loads(rec.read_text()).get("kind") if rec.is_file() else None
+
+        stems = [s for s in (stems if stems is not None else all_stems) if scene_kind(s) == kind]
+        _check(bool(stems), f"--kind {kind}: no {kind} scenes among the images to augment (scene kinds come from {src / 'scenes'})")
     config = AugmentConfig(per_image=per_image, min_paste=min_objects, max_paste=max_objects,
                            iou_threshold=iou_threshold, use_masks=masks, rotate=rotate)
     t0 = time.perf_counter()
-    made = augment_scattered_stacking(src, out_dir, seed=seed, config=config, stems=stems)
+    made = augment_scattered_stacking(src, out_dir, seed=seed, config=config, stems=stems, cut_from=cut_from)
     seconds = time.perf_counter() - t0
     n, occluded = _label_counts(out_dir / "labelTxt", made)
     n_in = len(stems) if stems is not None else len(all_stems)

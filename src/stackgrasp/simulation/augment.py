@@ -164,6 +164,7 @@ def augment_scattered_stacking(
     seed: int = 0,
     config: AugmentConfig | None = None,
     stems: list[str] | None = None,
+    cut_from: list[str] | None = None,
 ) -> list[str]:
     """Augment a DOTA-layout folder (``images/``, ``labelTxt/``) into ``out_dir``; returns the new stems.
 
@@ -175,9 +176,9 @@ def augment_scattered_stacking(
             them), so an object covered by a later paste keeps only its visible pixels. Where
             the source has no masks, a canvas object's mask is its box (later labels on top).
         seed: the output depends only on it and the inputs.
-        stems: canvases to augment (default: all labelled images). Cut objects come from the
-            same images only, so augmenting a training split never borrows pixels from
-            validation images.
+        stems: canvases to augment (default: all labelled images).
+        cut_from: images whose top-layer objects may be cut (default: the canvases), so
+            augmenting a training split never borrows pixels from validation images.
     """
     import cv2
 
@@ -193,7 +194,7 @@ def augment_scattered_stacking(
     images: dict[str, np.ndarray] = {}
     labels = {}
     pool: list[tuple[str, int]] = []  # (stem, label index) of top-layer objects
-    cut_from = None if stems is None else set(stems)
+    cut_from = set(cut_from) if cut_from is not None else (None if stems is None else set(stems))
     for lf in label_files:
         stem = lf.stem
         lab = read_dota_labels(lf)
