@@ -26,7 +26,7 @@ from stackgrasp.data.detection import (
     DotaDetectionDataset,
     collate_detections,
 )
-from stackgrasp.engine.trainer import TrainConfig
+from stackgrasp.engine.trainer import TrainConfig, unwrap_model
 from stackgrasp.errors import StackgraspError
 from stackgrasp.models.detection.anchors import (
     YOLOV3_ANCHORS,
@@ -172,7 +172,7 @@ class DetectorTrainTask:
         return model(images.to(device), targets)
 
     def evaluate(self, model: nn.Module, device: torch.device) -> dict[str, float]:
-        core = model.module if hasattr(model, "module") else model
+        core = unwrap_model(model)
         ev, _ = evaluate_dataset(
             core, self._val, self.cfg.eval_labels, self.cfg.eval_batch_size, device,
             self.cfg.eval_conf_threshold, 0.5, self.cfg.eval_score_threshold,
@@ -187,7 +187,7 @@ class DetectorTrainTask:
         }
 
     def checkpoint(self, model: nn.Module, half: bool = False) -> dict[str, Any]:
-        core = model.module if hasattr(model, "module") else model
+        core = unwrap_model(model)
         return checkpoint_payload(
             core,
             half=half,

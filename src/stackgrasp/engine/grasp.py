@@ -16,7 +16,7 @@ from stackgrasp.data.cornell import (
     load_cornell_splits,
     split_digest,
 )
-from stackgrasp.engine.trainer import TrainConfig
+from stackgrasp.engine.trainer import TrainConfig, unwrap_model
 from stackgrasp.errors import StackgraspError
 from stackgrasp.metrics.grasp import evaluate_grasps
 from stackgrasp.models.grasp.anchors import kmeans_anchor_sizes
@@ -84,7 +84,7 @@ class GraspTrainTask:
         return model(images.to(device), [t.to(device) for t in targets])
 
     def evaluate(self, model: nn.Module, device: torch.device) -> dict[str, float]:
-        core = model.module if hasattr(model, "module") else model
+        core = unwrap_model(model)
         preds = predict_grasps(core, self._val.images, device=device)
         pred_map = {s.id: np.c_[g, sc] for s, (g, sc) in zip(self.val_samples, preds)}
         gt_map = {s.id: gt for s, gt in zip(self.val_samples, self._val.grasps)}
@@ -92,7 +92,7 @@ class GraspTrainTask:
         return {"fitness": float(ev.gpsr or 0.0), "gpsr": float(ev.gpsr or 0.0), "correct": float(ev.correct), "images": float(ev.images)}
 
     def checkpoint(self, model: nn.Module, half: bool = False) -> dict[str, Any]:
-        core = model.module if hasattr(model, "module") else model
+        core = unwrap_model(model)
         return checkpoint_payload(
             core,
             half=half,

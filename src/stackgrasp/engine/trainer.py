@@ -78,6 +78,11 @@ class TrainTask(Protocol):
         ...
 
 
+def unwrap_model(model: nn.Module) -> nn.Module:
+    """The bare model inside a ``DistributedDataParallel`` wrapper (or the model itself)."""
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+
+
 class ModelEMA:
     """Exponential moving average of a model's floating-point state (weights and BN stats)."""
 
