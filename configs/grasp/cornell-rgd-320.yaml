@@ -1,3 +1,5 @@
+# Experiment, not the config of record: stopped at epoch 104/150 with 94.3 % best and 93.2 % mean
+# validation GPSR over its last 20 epochs, no better than cornell-rgd-224.yaml at twice the cost.
 # CPU-practical G-ResNet on ../shared/data/cornell-rgd-224 (224x224 R,G,D pngs, image-wise 80/20 split).
 # Backbone: ResNet18 without its last stage, trained from scratch; the 224 px images are upsampled to
 # 320 px (stride 16 -> 20x20 cells, 11 source px apart) for finer grasp centres.
