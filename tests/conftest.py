@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from stackgrasp.data.formats import write_cornell_rects
 from stackgrasp.geometry import rbox_to_corners
@@ -47,3 +48,13 @@ def make_tiny_cornell(root: Path, n: int = 8, size: int = 64, seed: int = 0) -> 
 @pytest.fixture()
 def tiny_cornell(tmp_path: Path) -> Path:
     return make_tiny_cornell(tmp_path / "cornell")
+
+
+@pytest.fixture()
+def one_torch_thread():
+    """One torch thread for the test: on a 2-core machine shared with other jobs it is faster
+    and steadier than two. Use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

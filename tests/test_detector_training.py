@@ -50,12 +50,7 @@ BG = (40, 40, 40)
 N_IMAGES, VAL = 8, ("00006", "00007")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make_tiny_dota(root: Path, n: int = N_IMAGES, seed: int = 0) -> Path:

@@ -39,13 +39,7 @@ from stackgrasp.models.grasp.postprocess import GraspPostProcessor
 SIZES = [[16.0, 8.0], [24.0, 10.0], [32.0, 12.0]]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # a training run shares the CPU: one intra-op thread is ~20x faster than fighting for two
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny_model(**overrides) -> GraspDetector:

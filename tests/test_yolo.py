@@ -42,13 +42,7 @@ from stackgrasp.models.detection import (
 from stackgrasp.models.detection.darknet import ConvBNAct, Darknet53, ResidualBlock
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """The CPU is shared with training runs: one thread is faster and steadier here."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _target(boxes, labels):
