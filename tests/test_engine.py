@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import torch
 
 from stackgrasp.engine.config import load_config
 from stackgrasp.engine.grasp import GraspTrainConfig, GraspTrainTask
-from stackgrasp.engine.trainer import Trainer, lr_factor, TrainConfig
+from stackgrasp.engine.trainer import ModelEMA, Trainer, TrainConfig, lr_factor
 from stackgrasp.models.grasp.detector import load_grasp_model
 
 
@@ -80,9 +81,9 @@ def test_train_writes_checkpoints_and_results(tiny_cornell, tmp_path):
 
 
 def test_ctrl_c_then_resume_equals_uninterrupted_run(tiny_cornell, tmp_path):
-    run(tiny_cornell, tmp_path / "straight", "train.epochs=2")
+    run(tiny_cornell, tmp_path / "straight", "train.epochs=2", "train.ema_tau=2")
     out = tmp_path / "split"
-    cfg = tiny_config(tiny_cornell, "train.epochs=2")
+    cfg = tiny_config(tiny_cornell, "train.epochs=2", "train.ema_tau=2")
     task = GraspTrainTask(cfg)
     calls = {"n": 0}
     real = task.loss
@@ -98,12 +99,17 @@ def test_ctrl_c_then_resume_equals_uninterrupted_run(tiny_cornell, tmp_path):
         Trainer(task, cfg.train, out, quiet=True).run()
     state = torch.load(out / "last.pt", weights_only=False)["train_state"]
     assert state["epoch"] == 1 and len(state["history"]) == 1
-    res = run(tiny_cornell, out, "train.epochs=2")  # resumes at epoch 2
+    res = run(tiny_cornell, out, "train.epochs=2", "train.ema_tau=2")  # resumes at epoch 2
     assert [h["epoch"] for h in res["history"]] == [1, 2]
     a, b = weights(tmp_path / "straight" / "last.pt"), weights(out / "last.pt")
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=f"tensor {k} differs after resume")
+    # the weight average (and its warm-up step count) resumes exactly too
+    sa, sb = (torch.load(p / "last.pt", weights_only=False)["train_state"] for p in (tmp_path / "straight", out))
+    assert sa["ema_updates"] == sb["ema_updates"] == 4
+    for k in sa["ema"]:
+        torch.testing.assert_close(sa["ema"][k], sb["ema"][k], rtol=0, atol=0, msg=f"EMA {k} differs after resume")
 
 
 def test_same_seed_same_weights_other_seed_differs(tiny_cornell, tmp_path):
@@ -120,6 +126,27 @@ def test_finished_run_does_nothing(tiny_cornell, tmp_path):
     before = (tmp_path / "r" / "last.pt").stat().st_mtime_ns
     res = run(tiny_cornell, tmp_path / "r", "train.epochs=1")
     assert res["epochs"] == 1 and (tmp_path / "r" / "last.pt").stat().st_mtime_ns == before
+
+
+@pytest.mark.parametrize("tau", [0.0, 3.0])
+def test_model_ema_matches_closed_form(tau):
+    """Averaging a weight that jumps from 0 to 1: the EMA is 1 - prod(decay_t) over the steps."""
+    model = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        model.weight.zero_()
+    ema = ModelEMA(model, 0.9, tau)
+    with torch.no_grad():
+        model.weight.fill_(1.0)
+    prod = 1.0
+    for t in range(1, 8):
+        d = 0.9 * (1 - math.exp(-t / tau)) if tau else 0.9
+        assert ema.current_decay() == pytest.approx(d)
+        ema.update(model)
+        prod *= d
+        assert float(ema.state["weight"]) == pytest.approx(1 - prod, rel=1e-6)
+    assert ema.updates == 7
+    if tau:  # the warm-up follows the jump much faster than a constant decay would
+        assert float(ema.state["weight"]) > 1 - 0.9**7
 
 
 def test_lr_schedules():

@@ -9,7 +9,7 @@
 # - No pretrained backbone exists here (DESIGN.md section 7), so the paper's Adam 1e-4 with x0.9
 #   per epoch (lr down to 0.2 % by epoch 60) is too timid: AdamW 1e-3 with 2 warm-up epochs and a
 #   cosine decay over 80 epochs, weight decay 5e-4 and an EMA of the weights, as from-scratch
-#   detectors are usually trained.
+#   detectors are usually trained (the EMA ramps up over the first ~1000 steps).
 # - Scattered stacking with 2 fresh pasted copies per stacked image and epoch (the paper makes 5
 #   once; new pastes every epoch give more variety for less time per epoch), plus flips, any
 #   rotation (the camera looks straight down) and mild colour jitter (sim-to-real).
@@ -60,6 +60,7 @@ train:
   min_lr_ratio: 0.01
   amp: bf16
   ema: 0.999
+  ema_tau: 500  # EMA warm-up (optimiser steps): without it the average is mostly random init for epochs
   grad_clip: 10.0
   workers: 0
   threads: 1

@@ -36,12 +36,13 @@ def bench_geometry(n_iou: int, n_nms: int, repeats: int, json_path: str | None) 
 @click.option("--threads", default=0, help="torch intra-op threads (0: leave as is).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
 def bench_grasp(weights: tuple[str, ...], names: tuple[str, ...], repeats: int, threads: int, json_path: str | None) -> None:
-    """Per-image latency (batch 1, CPU unless CUDA): preprocess / forward / decode+NMS, and total / bare backbone."""
+    """Per-image latency (batch 1, CPU): preprocess / forward / decode+NMS, and total / forward and / bare backbone."""
     from pathlib import Path
 
     import torch
 
-    from stackgrasp.benchmarks.grasp import latency_table, measure_grasp_latency
+    from stackgrasp.benchmarks.grasp import measure_grasp_latency
+    from stackgrasp.benchmarks.timing import latency_table
     from stackgrasp.models.grasp.detector import build_grasp_model, load_grasp_model
 
     if threads:
@@ -55,3 +56,51 @@ def bench_grasp(weights: tuple[str, ...], names: tuple[str, ...], repeats: int, 
     click.echo(f"torch threads = {torch.get_num_threads()}; medians of {repeats} runs; batch 1, fp32")
     if json_path:
         write_json_atomic(json_path, {"threads": torch.get_num_threads(), "models": [r.to_json() for r in rows]})
+
+
+@bench_group.command("detector")
+@click.option("--weights", type=click.Path(dir_okay=False), multiple=True,
+              help="Checkpoint(s) to time besides the named variants [default: models/sim-detector.pt if present].")
+@click.option("--model", "names", multiple=True, default=("r-yolov3", "r-yolov3-tiny"), show_default=True,
+              help="Named variants (416 px, 10 classes) to time with random weights.")
+@click.option("--image", "image_path", type=click.Path(dir_okay=False, exists=True),
+              help="Time on this RGB image (a scene gives a trained model a realistic NMS load) [default: a random frame].")
+@click.option("--size", default="480x640", show_default=True, help="HxW of the random frame.")
+@click.option("--repeats", default=20, show_default=True, help="Timed runs per step (median reported).")
+@click.option("--threads", default=0, help="torch intra-op threads (0: leave as is).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
+def bench_detector(weights: tuple[str, ...], names: tuple[str, ...], image_path: str | None, size: str, repeats: int,
+                   threads: int, json_path: str | None) -> None:
+    """Stage-1 latency (batch 1, CPU, fp32): letterbox / forward / decode+NMS, total / forward and / backbone."""
+    from pathlib import Path
+
+    import torch
+
+    from stackgrasp.benchmarks.detector import measure_detector_latency
+    from stackgrasp.benchmarks.timing import latency_table
+    from stackgrasp.models.detection.yolo import build_yolo_model, load_yolo_model
+
+    try:
+        hw = tuple(int(v) for v in size.lower().split("x"))
+        if len(hw) != 2 or min(hw) < 1:
+            raise ValueError
+    except ValueError:
+        raise click.BadParameter(f"expected HxW such as 480x640, got {size!r}", param_hint="--size") from None
+    image = None
+    if image_path:
+        from stackgrasp.data.detection import read_rgb
+
+        image = read_rgb(image_path)
+    if threads:
+        torch.set_num_threads(threads)
+    rows = [measure_detector_latency(build_yolo_model(n, num_classes=10), n, image, hw, repeats) for n in names]
+    if not weights and Path("models/sim-detector.pt").is_file():
+        weights = ("models/sim-detector.pt",)
+    for w in weights:
+        rows.append(measure_detector_latency(load_yolo_model(w), Path(w).name, image, hw, repeats))
+    click.echo(latency_table(rows))
+    frame = image_path or f"random {hw[0]}x{hw[1]} frame"
+    click.echo(f"torch threads = {torch.get_num_threads()}; medians of {repeats} runs; batch 1, fp32; input: {frame}")
+    if json_path:
+        write_json_atomic(json_path, {"threads": torch.get_num_threads(), "image": frame,
+                                      "models": [r.to_json() for r in rows]})

@@ -44,6 +44,7 @@ class TrainConfig:
     min_lr_ratio: float = 0.01  # cosine floor, as a fraction of lr
     amp: str = "bf16"  # bf16 | off
     ema: float = 0.0  # EMA decay per optimiser step; 0 = off
+    ema_tau: float = 0.0  # EMA warm-up in optimiser steps: decay_t = ema (1 - exp(-t / ema_tau)); 0 = none
     grad_clip: float = 10.0  # max gradient norm; 0 = off
     workers: int = 0  # DataLoader worker processes
     seed: int = 0
@@ -84,17 +85,32 @@ def unwrap_model(model: nn.Module) -> nn.Module:
 
 
 class ModelEMA:
-    """Exponential moving average of a model's floating-point state (weights and BN stats)."""
+    """Exponential moving average of a model's floating-point state (weights and BN stats).
 
-    def __init__(self, model: nn.Module, decay: float):
+    With ``tau > 0`` the decay ramps up as ``decay (1 - exp(-updates / tau))``, so the average
+    follows the fast early changes of a from-scratch run instead of keeping the random init
+    (with a constant 0.999, 75 % of the average is still the init after 280 steps).
+    """
+
+    def __init__(self, model: nn.Module, decay: float, tau: float = 0.0):
         self.decay = decay
+        self.tau = tau
+        self.updates = 0
         self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    def current_decay(self) -> float:
+        """The decay the next :meth:`update` applies."""
+        if self.tau <= 0:
+            return self.decay
+        return self.decay * (1.0 - math.exp(-(self.updates + 1) / self.tau))
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
+        d = self.current_decay()
+        self.updates += 1
         for k, v in model.state_dict().items():
             if v.is_floating_point():
-                self.state[k].mul_(self.decay).add_(v.detach(), alpha=1 - self.decay)
+                self.state[k].mul_(d).add_(v.detach(), alpha=1 - d)
             else:
                 self.state[k].copy_(v)
 
@@ -186,7 +202,7 @@ class Trainer:
 
         model = self.task.build_model().to(device)
         optimizer = _make_optimizer(cfg, model)
-        ema = ModelEMA(model, cfg.ema) if cfg.ema > 0 else None
+        ema = ModelEMA(model, cfg.ema, cfg.ema_tau) if cfg.ema > 0 else None
         start_epoch, best, history = 0, -math.inf, []
         last_path = self.out_dir / "last.pt"
         if self.resume and last_path.is_file():
@@ -196,6 +212,7 @@ class Trainer:
             optimizer.load_state_dict(state["optimizer"])
             if ema is not None and state.get("ema") is not None:
                 ema.state = {k: v.to(device) for k, v in state["ema"].items()}
+                ema.updates = int(state.get("ema_updates", 0))
             start_epoch, best, history = state["epoch"], state["best_fitness"], state["history"]
             torch.set_rng_state(state["torch_rng"])
             self._log(f"resumed from {last_path} at epoch {start_epoch}/{cfg.epochs}")
@@ -316,6 +333,7 @@ class Trainer:
             "epoch": epoch,
             "optimizer": optimizer.state_dict(),
             "ema": ema.state if ema is not None else None,
+            "ema_updates": ema.updates if ema is not None else 0,
             "best_fitness": best,
             "history": history,
             "torch_rng": torch.get_rng_state(),

@@ -1,0 +1,58 @@
+"""`stackgrasp bench grasp|detector`: the tables and JSON figures are consistent (never timed limits)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from stackgrasp.cli import main
+from stackgrasp.models.detection.yolo import build_yolo_model, count_parameters
+
+
+@pytest.fixture
+def in_tmp(tmp_path, monkeypatch, one_torch_thread):
+    monkeypatch.chdir(tmp_path)  # no models/*.pt default checkpoints here
+    return tmp_path
+
+
+def check_rows(rows: list[dict]) -> None:
+    for r in rows:
+        parts = r["preprocess_ms"] + r["forward_ms"] + r["decode_nms_ms"]
+        assert r["total_ms"] == pytest.approx(parts)
+        assert r["total_over_forward"] == pytest.approx(r["total_ms"] / r["forward_ms"]) and r["total_over_forward"] > 1
+        assert r["total_over_backbone"] == pytest.approx(r["total_ms"] / r["backbone_forward_ms"])
+        assert 0 < r["backbone_forward_ms"] and r["parameters"] > 0
+
+
+def test_bench_detector_json_and_table(in_tmp):
+    res = CliRunner().invoke(main, ["bench", "detector", "--model", "r-yolov3-tiny", "--repeats", "1",
+                                    "--size", "120x160", "--json", "d.json"])
+    assert res.exit_code == 0, res.output
+    assert "r-yolov3-tiny" in res.output and "total/forward" in res.output
+    out = json.loads((in_tmp / "d.json").read_text())
+    assert [r["name"] for r in out["models"]] == ["r-yolov3-tiny"] and out["image"] == "random 120x160 frame"
+    expected = count_parameters(build_yolo_model("r-yolov3-tiny", num_classes=10))
+    assert out["models"][0]["input_size"] == 416 and out["models"][0]["parameters"] == expected
+    check_rows(out["models"])
+
+
+@pytest.mark.parametrize("size", ["640", "ax480", "0x640"])
+def test_bench_detector_bad_size_is_named(in_tmp, size):
+    res = CliRunner().invoke(main, ["bench", "detector", "--model", "r-yolov3-tiny", "--size", size])
+    assert res.exit_code == 2 and "--size" in res.output and "HxW" in res.output
+
+
+def test_bench_detector_unknown_model_is_a_clear_error(in_tmp):
+    res = CliRunner().invoke(main, ["bench", "detector", "--model", "r-yolov9", "--repeats", "1"])
+    assert res.exit_code != 0 and "r-yolov9" in res.output and "r-yolov3-tiny" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_bench_grasp_json(in_tmp):
+    res = CliRunner().invoke(main, ["bench", "grasp", "--model", "g-resnet18", "--repeats", "1", "--json", "g.json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads((in_tmp / "g.json").read_text())
+    assert [r["name"] for r in out["models"]] == ["g-resnet18"]
+    check_rows(out["models"])
