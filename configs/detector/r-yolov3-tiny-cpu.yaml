@@ -10,6 +10,13 @@
 #   per epoch (lr down to 0.2 % by epoch 60) is too timid: AdamW 1e-3 with 2 warm-up epochs and a
 #   cosine decay over 80 epochs, weight decay 5e-4 and an EMA of the weights, as from-scratch
 #   detectors are usually trained (the EMA ramps up over the first ~1000 steps).
+# - Objectness by binary cross-entropy, which is what darknet's gradient (1 - C on the logit)
+#   amounts to. The paper's squared error (eq. 3) times sigmoid' is ~0.02 for a positive at the
+#   1 % prior (the bias init), against ~1 for BCE: with mse, recall was 27 % after 7 epochs.
+# - The angle as (cos 2 theta, sin 2 theta), not the paper's theta / 180: besides having no jump
+#   at 0/180, a 10 deg error costs 0.12 in squared chord against 0.003 in (dtheta / 180)^2, and
+#   thin objects (pens, screwdrivers: 13-28 px wide) need the angle within a few degrees for
+#   IoU > 0.5. Same schedule, validation AP50 after 6 epochs: 65 % (cos_sin) vs 30 % (linear).
 # - Scattered stacking with 2 fresh pasted copies per stacked image and epoch (the paper makes 5
 #   once; new pastes every epoch give more variety for less time per epoch), plus flips, any
 #   rotation (the camera looks straight down) and mild colour jitter (sim-to-real).
@@ -18,6 +25,8 @@ model:
   width: 0.5
   input_size: 320
   pre_nms_top_k: 300
+  theta_encoding: cos_sin  # (cos 2theta, sin 2theta); the paper's linear theta/180 trains far slower (see above)
+  conf_loss: bce  # darknet's objectness gradient; squared error (eq. 3) on a 1 % prior learns ~50x slower
 anchors: kmeans
 pretrained: null
 eval_labels: top
