@@ -29,7 +29,8 @@ if [ -z "${SCORE_ONLY:-}" ]; then
 fi
 mkdir -p runs/report
 for r in "${ORDER[@]}"; do
-  [ -f "runs/$r/best.pt" ] || { echo "runs/$r/best.pt missing: not scored"; continue; }
+  done_epochs=$(python -c "import json,sys; print(len(json.load(open(sys.argv[1]))['history']))" "runs/$r/results.json" 2>/dev/null || echo 0)
+  if [ "$done_epochs" != "$EPOCHS" ]; then echo "runs/$r: $done_epochs of $EPOCHS epochs done, not scored"; continue; fi
   for labels in top full; do
     stackgrasp eval detector --weights "runs/$r/best.pt" --data data/sim-test --split all --labels "$labels" \
       --json "runs/report/$r-$labels.json" --pred-out "predictions/$r-test-$labels" > "runs/report/$r-$labels.txt" 2>/dev/null
