@@ -56,3 +56,10 @@ def test_bench_grasp_json(in_tmp):
     out = json.loads((in_tmp / "g.json").read_text())
     assert [r["name"] for r in out["models"]] == ["g-resnet18"]
     check_rows(out["models"])
+
+
+def test_bench_detector_unreadable_image_is_named(in_tmp):
+    (in_tmp / "scene.png").write_bytes(b"not a png")
+    res = CliRunner().invoke(main, ["bench", "detector", "--model", "r-yolov3-tiny", "--repeats", "1", "--image", "scene.png"])
+    assert res.exit_code != 0 and "scene.png" in res.output and "not a readable image" in res.output
+    assert "Traceback" not in res.output

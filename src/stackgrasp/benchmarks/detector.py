@@ -7,7 +7,8 @@ import torch
 
 from stackgrasp.benchmarks.timing import Latency, time_call
 from stackgrasp.models.detection.inference import preprocess
-from stackgrasp.models.detection.yolo import YOLOv3, count_parameters
+from stackgrasp.models import count_parameters
+from stackgrasp.models.detection.yolo import YOLOv3
 
 
 @torch.no_grad()

@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from stackgrasp.benchmarks.timing import Latency, time_call
+from stackgrasp.models import count_parameters
 from stackgrasp.models.grasp.detector import GraspDetector
 from stackgrasp.models.grasp.inference import preprocess
 
@@ -30,5 +31,4 @@ def measure_grasp_latency(model: GraspDetector, name: str, source_hw: tuple[int,
     dec = time_call("decode+nms", decode, repeats)
     xn = (x - model.pixel_mean) / model.pixel_std
     bb = time_call("backbone", lambda: model.backbone(xn), repeats)
-    params = sum(p.numel() for p in model.parameters() if p.requires_grad)
-    return Latency(name, cfg.input_size, params, 1e3 * pre.median, 1e3 * fwd.median, 1e3 * dec.median, 1e3 * bb.median)
+    return Latency(name, cfg.input_size, count_parameters(model), 1e3 * pre.median, 1e3 * fwd.median, 1e3 * dec.median, 1e3 * bb.median)

@@ -12,6 +12,21 @@ def bench_group() -> None:
     """Time the package's hot paths; each prints a table and ratios to a baseline from the same run."""
 
 
+def _report_latency(rows: list, repeats: int, json_path: str | None, image: str | None = None) -> None:
+    """Print a latency table and its run settings (``image``: what the models ran on, when it
+    is not the default); write them as JSON when asked."""
+    import torch
+
+    from stackgrasp.benchmarks.timing import latency_table
+
+    click.echo(latency_table(rows))
+    click.echo(f"torch threads = {torch.get_num_threads()}; medians of {repeats} runs; batch 1, fp32"
+               + (f"; input: {image}" if image else ""))
+    if json_path:
+        extra = {"image": image} if image else {}
+        write_json_atomic(json_path, {"threads": torch.get_num_threads(), **extra, "models": [r.to_json() for r in rows]})
+
+
 @bench_group.command("geometry")
 @click.option("--boxes", "n_iou", default=1000, show_default=True, help="N for the N x N rbox_iou timing.")
 @click.option("--nms-boxes", "n_nms", default=1000, show_default=True, help="Boxes for the NMS timing.")
@@ -42,7 +57,6 @@ def bench_grasp(weights: tuple[str, ...], names: tuple[str, ...], repeats: int, 
     import torch
 
     from stackgrasp.benchmarks.grasp import measure_grasp_latency
-    from stackgrasp.benchmarks.timing import latency_table
     from stackgrasp.models.grasp.detector import build_grasp_model, load_grasp_model
 
     if threads:
@@ -52,10 +66,7 @@ def bench_grasp(weights: tuple[str, ...], names: tuple[str, ...], repeats: int, 
         weights = ("models/cornell-rgd.pt",)
     for w in weights:
         rows.append(measure_grasp_latency(load_grasp_model(w), Path(w).name, repeats=repeats))
-    click.echo(latency_table(rows))
-    click.echo(f"torch threads = {torch.get_num_threads()}; medians of {repeats} runs; batch 1, fp32")
-    if json_path:
-        write_json_atomic(json_path, {"threads": torch.get_num_threads(), "models": [r.to_json() for r in rows]})
+    _report_latency(rows, repeats, json_path)
 
 
 @bench_group.command("detector")
@@ -77,7 +88,6 @@ def bench_detector(weights: tuple[str, ...], names: tuple[str, ...], image_path:
     import torch
 
     from stackgrasp.benchmarks.detector import measure_detector_latency
-    from stackgrasp.benchmarks.timing import latency_table
     from stackgrasp.models.detection.yolo import build_yolo_model, load_yolo_model
 
     try:
@@ -98,9 +108,5 @@ def bench_detector(weights: tuple[str, ...], names: tuple[str, ...], image_path:
         weights = ("models/sim-detector.pt",)
     for w in weights:
         rows.append(measure_detector_latency(load_yolo_model(w), Path(w).name, image, hw, repeats))
-    click.echo(latency_table(rows))
     frame = image_path or f"random {hw[0]}x{hw[1]} frame"
-    click.echo(f"torch threads = {torch.get_num_threads()}; medians of {repeats} runs; batch 1, fp32; input: {frame}")
-    if json_path:
-        write_json_atomic(json_path, {"threads": torch.get_num_threads(), "image": frame,
-                                      "models": [r.to_json() for r in rows]})
+    _report_latency(rows, repeats, json_path, image=frame)

@@ -7,6 +7,7 @@ from typing import Any
 import torch
 
 from stackgrasp.errors import StackgraspError
+from stackgrasp.models import count_parameters
 from stackgrasp.models.grasp.detector import GRASP_MODELS, build_grasp_model
 
 
@@ -20,11 +21,6 @@ def _detection_models() -> dict[str, Any]:
 
 def model_names() -> list[str]:
     return list(GRASP_MODELS) + list(_detection_models())
-
-
-def count_parameters(model: torch.nn.Module) -> int:
-    """Learnable parameters."""
-    return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
 def model_info(name: str, classes: int | None = None) -> dict[str, Any]:

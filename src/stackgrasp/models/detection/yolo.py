@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from stackgrasp.errors import StackgraspError
+from stackgrasp.models import count_parameters
 from stackgrasp.models.checkpoint import load_weights, read_checkpoint, storage_state_dict
 from stackgrasp.models.detection.anchors import (
     YOLOV3_ANCHORS,
@@ -366,11 +367,6 @@ def build_yolo_model(
     """A named variant (:data:`YOLO_MODELS`) with config overrides (e.g. ``num_classes=10``,
     ``width=0.5``, ``theta_encoding='cos_sin'``, ``anchors=kmeans_anchors(...)``)."""
     return YOLOv3(_config_for(name, **overrides), pretrained_backbone)
-
-
-def count_parameters(model: nn.Module) -> int:
-    """Learnable parameters (``requires_grad``)."""
-    return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
 def model_info(name: str, classes: int = 10, **overrides: Any) -> dict[str, Any]:
