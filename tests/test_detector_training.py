@@ -263,6 +263,41 @@ def test_evaluate_detector_keys_and_rescorable_files(trained, tiny_dota, tmp_pat
     assert full.metrics.classes["bar"].gt == 4 and full.pred_dir is None
 
 
+def test_fine_tuning_starts_from_the_checkpoint_at_another_input_size(trained, tiny_dota, tmp_path):
+    """weights=CKPT: every tensor is the checkpoint's and its anchors are rescaled to the new
+    input size (not refitted by k-means), so the head's outputs keep their meaning."""
+    src = load_yolo_model(trained / "best.pt")
+    cfg = tiny_cfg(tiny_dota, "anchors=kmeans", "model.input_size=96", f"weights={trained / 'best.pt'}")
+    task = DetectorTrainTask(cfg)
+    assert task.model_cfg.input_size == 96
+    np.testing.assert_allclose(task.model_cfg.anchors, np.asarray(src.config.anchors) * 1.5)
+    model = task.build_model()
+    assert model.training
+    for k, v in src.state_dict().items():
+        assert torch.equal(model.state_dict()[k], v), k
+    # it trains and writes its checkpoints like any run
+    res = Trainer(task, cfg.train, tmp_path / "ft", quiet=True).run()
+    assert res["epochs"] == 1 and load_yolo_model(tmp_path / "ft" / "best.pt").config.input_size == 96
+    # anchors=config keeps the configured anchors
+    own = [[8.0, 4.0], [16.0, 8.0], [24.0, 12.0], [32.0, 16.0], [40.0, 20.0], [48.0, 24.0]]
+    cfg2 = tiny_cfg(tiny_dota, "anchors=config", f"model.anchors={own}", f"weights={trained / 'best.pt'}")
+    assert DetectorTrainTask(cfg2).model_cfg.anchors == own
+
+
+def test_fine_tuning_refuses_a_checkpoint_that_does_not_fit(trained, tiny_dota, tmp_path):
+    with pytest.raises(StackgraspError, match="model.width"):
+        DetectorTrainTask(tiny_cfg(tiny_dota, "model.width=0.25", f"weights={trained / 'best.pt'}"))
+    with pytest.raises(StackgraspError, match="model.rotated"):
+        DetectorTrainTask(tiny_cfg(tiny_dota, "name=yolov3-tiny", f"weights={trained / 'best.pt'}"))
+    with pytest.raises(StackgraspError, match="weights file not found"):
+        DetectorTrainTask(tiny_cfg(tiny_dota, f"weights={tmp_path / 'nope.pt'}"))
+    ckpt = torch.load(trained / "best.pt", weights_only=True)
+    ckpt["class_names"] = ckpt["model_config"]["class_names"] = ["block", "cup"]
+    torch.save(ckpt, tmp_path / "other.pt")
+    with pytest.raises(StackgraspError, match="classes"):
+        DetectorTrainTask(tiny_cfg(tiny_dota, f"weights={tmp_path / 'other.pt'}"))
+
+
 def test_axis_aligned_baseline_trains_and_scores_against_hulls(tiny_dota, tmp_path):
     cfg = tiny_cfg(tiny_dota, "name=yolov3-tiny")
     task = DetectorTrainTask(cfg)

@@ -482,7 +482,9 @@ def test_load_grasp_model_errors(tmp_path):
     [
         ("resnet18", 32, 512),
         ("resnet18", 16, 256),
+        ("resnet18", 8, 256),
         ("resnet34", 16, 256),
+        ("resnet50", 8, 256),
         ("resnet50", 32, 2048),
         ("resnet50", 16, 1024),
         ("mobilenet_v3_large", 32, 960),
@@ -501,7 +503,25 @@ def test_backbone_bad_arguments():
     with pytest.raises(StackgraspError, match="unknown backbone"):
         build_backbone("vgg16")
     with pytest.raises(StackgraspError, match="feature_stride"):
-        build_backbone("resnet18", feature_stride=8)
+        build_backbone("resnet18", feature_stride=4)
+    with pytest.raises(StackgraspError, match="ResNet"):
+        build_backbone("mobilenet_v3_large", feature_stride=8)
+
+
+def test_stride8_merge_sees_both_stages():
+    """The stride-8 output is lateral(C2) + up2(reduce(C3)): changing either stage's features changes it,
+    and each stride-16 cell feeds exactly the 2x2 stride-8 cells under it (nearest upsampling)."""
+    torch.manual_seed(0)
+    bb = build_backbone("resnet18", 3, 8).eval()
+    merge = bb.body
+    x = torch.rand(1, 3, 64, 64)
+    with torch.no_grad():
+        c2 = merge.to_c2(x)
+        c3 = merge.layer3(c2)
+        up = merge.reduce(c3).repeat_interleave(2, -1).repeat_interleave(2, -2)
+        expected = merge.smooth(merge.lateral(c2) + up)
+        assert torch.allclose(bb(x), expected, atol=1e-5)
+        assert c2.shape[-1] == 8 and c3.shape[-1] == 4
 
 
 def test_pretrained_missing_file_message(tmp_path):
@@ -558,6 +578,15 @@ def test_pretrained_file_is_loaded(tmp_path):
     det2 = build_grasp_model("g-resnet18", pretrained_backbone=tmp_path / "resnet18.pth", feature_stride=16, input_size=64, head_channels=32)
     assert torch.equal(det2.backbone.body[4][0].conv1.weight, state["layer1.0.conv1.weight"])
     assert not torch.equal(det.backbone.body[4][0].conv1.weight, state["layer1.0.conv1.weight"])
+
+
+def test_pretrained_file_is_loaded_into_the_stride8_backbone(tmp_path):
+    torch.manual_seed(5)
+    state = torchvision.models.resnet18(weights=None).state_dict()
+    torch.save(state, tmp_path / "resnet18.pth")
+    merge = build_backbone("resnet18", 3, 8, pretrained=tmp_path / "resnet18.pth").body
+    assert torch.equal(merge.to_c2[5][1].conv2.weight, state["layer2.1.conv2.weight"])
+    assert torch.equal(merge.layer3[0].conv1.weight, state["layer3.0.conv1.weight"])
 
 
 def test_pretrained_mobilenet_file_is_loaded(tmp_path):

@@ -50,7 +50,8 @@ def train_detector(config_path: str | None, out_dir: str, pretrained: str | None
     """R-YOLOv3 / YOLOv3 top-layer object detector on a DOTA-layout dataset.
 
     OVERRIDES are key=value pairs on the config, e.g. data.root=DIR train.epochs=100
-    name=r-yolov3-tiny model.width=0.5 model.input_size=256 data.labels=full. The best
+    name=r-yolov3-tiny model.width=0.5 model.input_size=256 data.labels=full;
+    weights=runs/det/best.pt fine-tunes from a checkpoint (e.g. at another input size). The best
     epoch by validation AP50 (top-layer scoring by default) is saved as OUT/best.pt.
     Under torchrun each process trains on its share of every epoch (DDP).
     """

@@ -35,7 +35,9 @@ from stackgrasp.models.detection.anchors import (
     scale_anchors,
 )
 from stackgrasp.models.detection.evaluation import evaluate_dataset
+from stackgrasp.models.checkpoint import load_weights, read_checkpoint
 from stackgrasp.models.detection.yolo import (
+    CHECKPOINT_KIND,
     YOLO_MODELS,
     YOLOModelConfig,
     YOLOv3,
@@ -63,6 +65,9 @@ class DetectorTrainConfig:
     model: dict[str, Any] = field(default_factory=dict)
     anchors: str = "default"  # default (the variant's, rescaled to input_size) | kmeans (on the training targets) | config
     pretrained: str | None = None  # darknet weight file for the backbone (darknet53.conv.74)
+    # a stackgrasp detector checkpoint to start from (fine-tuning, e.g. at another input size):
+    # all its weights, and its anchors rescaled to model.input_size (unless anchors=config)
+    weights: str | None = None
     eval_labels: str = "top"  # top (occluded objects are not objects) | full
     eval_conf_threshold: float = 0.005  # decoding threshold while scoring AP
     eval_score_threshold: float = 0.5  # precision / recall at this score
@@ -138,6 +143,28 @@ class DetectorTrainTask:
             self.model_cfg.anchors = kmeans_anchors(wh, k, seed=dc.seed)
             self.anchor_fit = {"mean_best_iou": mean_best_iou(wh, self.model_cfg.anchors)}
             self.model_cfg.validate()
+        self._init: dict[str, Any] | None = self._read_init_weights() if cfg.weights else None
+
+    def _read_init_weights(self) -> dict[str, Any]:
+        """The checkpoint of ``cfg.weights``, checked against this run's model; its anchors
+        (rescaled to this input size) replace default / k-means ones, since the head was trained on them."""
+        path = self.cfg.weights
+        ckpt = read_checkpoint(path, CHECKPOINT_KIND, "object-detector")
+        src = YOLOModelConfig.from_dict(ckpt["model_config"])
+        mc = self.model_cfg
+        names = list(src.class_names or ckpt.get("class_names") or [])
+        if names != list(mc.class_names or []):
+            raise StackgraspError(f"weights={path}: classes {names} differ from the data's {mc.class_names}")
+        for key in ("backbone", "width", "rotated", "theta_encoding", "anchor_masks"):
+            if getattr(src, key) != getattr(mc, key):
+                raise StackgraspError(
+                    f"weights={path}: model.{key} is {getattr(src, key)!r} there but {getattr(mc, key)!r} in this run"
+                )
+        if self.cfg.anchors != "config":
+            mc.anchors = scale_anchors(src.anchors, src.input_size, mc.input_size)
+            self.anchor_fit = {}
+            mc.validate()
+        return ckpt
 
     def _check_extra_leak(self) -> None:
         """Offline-augmented images (``<id>_aug<k>``) made from a validation image would leak it."""
@@ -158,7 +185,10 @@ class DetectorTrainTask:
 
     # --- TrainTask
     def build_model(self) -> nn.Module:
-        return YOLOv3(YOLOModelConfig.from_dict(asdict(self.model_cfg)), self.cfg.pretrained)
+        model = YOLOv3(YOLOModelConfig.from_dict(asdict(self.model_cfg)), self.cfg.pretrained)
+        if self._init is not None:
+            load_weights(model, self._init, self.cfg.weights).train()
+        return model
 
     def train_dataset(self) -> DotaDetectionDataset:
         return self._train

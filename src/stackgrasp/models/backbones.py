@@ -2,8 +2,9 @@
 
 A backbone maps ``(B, C_in, H, W)`` images to ``(B, C_out, H / s, W / s)`` features with
 ``s = feature_stride`` (32: the paper's, ResNet50 at 320 -> 10x10x2048; 16: the last stage
-dropped, a finer grid for small inputs and CPUs). Pretrained weights come only from a local
-torchvision state-dict file.
+dropped, a finer grid for small inputs and CPUs; 8, ResNets only: the last stage dropped and the
+stride-16 features upsampled onto the stride-8 ones, FPN-style, for finer grasp centres).
+Pretrained weights come only from a local torchvision state-dict file.
 """
 
 from __future__ import annotations
@@ -31,6 +32,32 @@ class Backbone(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.body(x)
+
+
+class TopDownMerge(nn.Module):
+    """Stride-8 features from a ResNet without its last stage: ``lateral(C2) + up2(reduce(C3))``,
+    then a 3x3 conv (FPN's top-down step). ``(B, C_in, H, W) -> (B, channels, H / 8, W / 8)``."""
+
+    def __init__(self, to_c2: nn.Module, layer3: nn.Module, c2_channels: int, c3_channels: int, channels: int = 256):
+        super().__init__()
+        self.to_c2 = to_c2
+        self.layer3 = layer3
+        self.lateral = nn.Conv2d(c2_channels, channels, 1)
+        self.reduce = nn.Conv2d(c3_channels, channels, 1)
+        self.smooth = nn.Sequential(
+            nn.Conv2d(channels, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels), nn.ReLU(inplace=True)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        c2 = self.to_c2(x)
+        c3 = self.layer3(c2)
+        up = nn.functional.interpolate(self.reduce(c3), size=c2.shape[-2:], mode="nearest")
+        return self.smooth(self.lateral(c2) + up)
+
+
+def _block_channels(layer: nn.Sequential) -> int:
+    last = layer[-1]
+    return last.conv3.out_channels if hasattr(last, "conv3") else last.conv2.out_channels
 
 
 def _load_state_dict(model: nn.Module, path: str | PathLike[str], name: str) -> None:
@@ -92,13 +119,16 @@ def build_backbone(
     Args:
         name: one of :data:`BACKBONES`.
         in_channels: input channels (3 for RGB / RGD, 4 for RGB-D).
-        feature_stride: 32 (full network) or 16 (last stage dropped).
+        feature_stride: 32 (full network), 16 (last stage dropped) or, for ResNets, 8
+            (:class:`TopDownMerge` of the stride-8 and stride-16 stages, 256 channels).
         pretrained: path of a local torchvision state dict for the full classification model.
     """
     if name not in BACKBONES:
         raise StackgraspError(f"unknown backbone {name!r}; expected one of {', '.join(BACKBONES)}")
-    if feature_stride not in (16, 32):
-        raise StackgraspError(f"feature_stride must be 16 or 32, got {feature_stride}")
+    if feature_stride not in (8, 16, 32):
+        raise StackgraspError(f"feature_stride must be 8, 16 or 32, got {feature_stride}")
+    if feature_stride == 8 and not name.startswith("resnet"):
+        raise StackgraspError(f"feature_stride 8 is for the ResNet backbones, not {name} (use 16 or 32)")
     if name.startswith("resnet"):
         net = getattr(torchvision.models, name)(weights=None)
         if pretrained is not None:
@@ -110,12 +140,12 @@ def build_backbone(
                 w = old.weight
                 reps = [w[:, i % 3 : i % 3 + 1] for i in range(in_channels)]
                 net.conv1.weight.copy_(torch.cat(reps, 1) * 3 / in_channels)
-        layers = [net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3]
-        if feature_stride == 32:
-            layers.append(net.layer4)
-        last = layers[-1][-1]
-        out = last.conv3.out_channels if hasattr(last, "conv3") else last.conv2.out_channels
-        return Backbone(nn.Sequential(*layers), out, feature_stride)
+        stem = [net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2]
+        if feature_stride == 8:
+            merge = TopDownMerge(nn.Sequential(*stem), net.layer3, _block_channels(net.layer2), _block_channels(net.layer3))
+            return Backbone(merge, merge.lateral.out_channels, 8)
+        layers = [*stem, net.layer3] + ([net.layer4] if feature_stride == 32 else [])
+        return Backbone(nn.Sequential(*layers), _block_channels(layers[-1]), feature_stride)
     net = torchvision.models.mobilenet_v3_large(weights=None)
     if pretrained is not None:
         _load_state_dict(net, pretrained, name)
