@@ -354,6 +354,18 @@ def test_cli_eval_predict_anchors(trained, tiny_dota, tmp_path):
     scores = [o["score"] for o in pj["objects"]]
     assert scores == sorted(scores, reverse=True)
 
+    # test-time augmentation: 8 views fused, said so in the output and the JSON
+    r = runner.invoke(eval_detector, ["--weights", str(weights), "--data", str(tiny_dota), "--split", "test", "--tta",
+                                      "--pred-out", str(tmp_path / "pt"), "--json", str(tmp_path / "t.json"),
+                                      "--device", "cpu", "--timing-images", "0"])
+    assert r.exit_code == 0, r.output
+    assert "TTA x8" in r.output and json.loads((tmp_path / "t.json").read_text())["tta"][1] == "rot90"
+    assert data["tta"] is None
+    r = runner.invoke(predict_detector, [str(tiny_dota / "images" / "00006.png"), "--weights", str(weights), "--tta",
+                                         "--out", str(tmp_path / "t.png"), "--conf-threshold", "0.0", "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    assert len(json.loads((tmp_path / "t.json").read_text())["tta"]) == 8
+
     r = runner.invoke(anchors_cmd, [str(tiny_dota), "--k", "3", "--input-size", "64", "--json", str(tmp_path / "a.json")])
     assert r.exit_code == 0, r.output
     a = json.loads((tmp_path / "a.json").read_text())

@@ -103,14 +103,16 @@ def train_detector(config_path: str | None, out_dir: str, pretrained: str | None
 @click.option("--timing-images", type=int, default=50, show_default=True,
               help="ms/image is measured on this many images at the model's own thresholds (0: skip).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--tta", is_flag=True, help="Test-time augmentation: fuse the detections of the 8 flips / quarter turns of the image (8x the time).")
 @click.option("--threads", type=int, default=0, show_default=True, help="torch CPU threads (0: leave as is; 1 on a busy CPU).")
 def eval_detector(weights: Path, data_dir: Path, split: str, labels: str, pred_out: Path | None, json_path: Path | None,
                   iou_threshold: float, score_threshold: float, conf_threshold: float, batch_size: int,
-                  timing_images: int, device: str, threads: int) -> None:
+                  timing_images: int, tta: bool, device: str, threads: int) -> None:
     """Run an object detector on a DOTA-layout folder, write DOTA task-1 files, report AP50 and speed."""
     from stackgrasp.cli.eval import _fmt, _run_reporting_warnings, _table
     from stackgrasp.errors import StackgraspError
     from stackgrasp.models.detection.evaluation import evaluate_detector
+    from stackgrasp.models.detection.tta import D4_VIEWS
     from stackgrasp.models.detection.yolo import load_yolo_model
 
     if batch_size < 1:
@@ -122,7 +124,7 @@ def eval_detector(weights: Path, data_dir: Path, split: str, labels: str, pred_o
     pred_out = pred_out or Path("predictions") / f"{weights.stem}-{data_dir.resolve().name}-{split}"
     ev = _run_reporting_warnings(lambda: evaluate_detector(
         model, data_dir, split, labels, pred_out, batch_size, dev, conf_threshold, iou_threshold, score_threshold,
-        progress=True, timing_images=timing_images,
+        progress=True, timing_images=timing_images, tta=D4_VIEWS if tta else None,
     ))
     res = ev.metrics
     rows = [
@@ -135,7 +137,7 @@ def eval_detector(weights: Path, data_dir: Path, split: str, labels: str, pred_o
     click.echo(_table(["class", "gt", "dets", "tp", "fp", "P (%)", "R (%)", "AP (%)", "AP07 (%)"], rows))
     click.echo(
         f"images: {res.images} ({split}{', ' + ev.split_file if ev.split_file else ''})  labels: {labels}  "
-        f"IoU > {res.iou_threshold:g}  P/R at score >= {res.score_threshold:g}  "
+        f"IoU > {res.iou_threshold:g}  P/R at score >= {res.score_threshold:g}  {'TTA x8  ' if tta else ''}"
         + (f"{ev.ms_per_image:.1f} ms/image (batch {batch_size}, {dev.type}, {ev.timing_images} images)"
            if ev.ms_per_image is not None else "ms/image not measured")
     )
@@ -159,9 +161,10 @@ def eval_detector(weights: Path, data_dir: Path, split: str, labels: str, pred_o
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Detections as JSON [default: OUT with .json].")
 @click.option("--conf-threshold", type=float, default=None, help="Score threshold [default: the model's].")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--tta", is_flag=True, help="Test-time augmentation: fuse the detections of the 8 flips / quarter turns of the image (8x the time).")
 @click.option("--threads", type=int, default=0, show_default=True, help="torch CPU threads (0: leave as is).")
 def predict_detector(image: Path, weights: Path, out_png: Path, json_path: Path | None, conf_threshold: float | None,
-                     device: str, threads: int) -> None:
+                     tta: bool, device: str, threads: int) -> None:
     """Top-layer objects on IMAGE (source pixels, degrees CCW on screen); the top object (highest
     score, grasped first) is drawn thick and yellow."""
     import numpy as np
@@ -169,6 +172,7 @@ def predict_detector(image: Path, weights: Path, out_png: Path, json_path: Path 
     from stackgrasp.data.detection import read_rgb
     from stackgrasp.geometry import rbox_to_corners
     from stackgrasp.models.detection.inference import draw_detections, predict_objects
+    from stackgrasp.models.detection.tta import D4_VIEWS
     from stackgrasp.models.detection.yolo import load_yolo_model
     from stackgrasp.visualize import save_rgb
 
@@ -176,7 +180,7 @@ def predict_detector(image: Path, weights: Path, out_png: Path, json_path: Path 
     dev = _device(device, threads)
     model.to(dev)
     rgb = read_rgb(image)
-    (det,) = predict_objects(model, [rgb], 1, dev, conf_threshold)
+    (det,) = predict_objects(model, [rgb], 1, dev, conf_threshold, tta=D4_VIEWS if tta else None)
     names = model.class_names
     save_rgb(out_png, draw_detections(rgb, det, names))
     objects = [
@@ -191,7 +195,7 @@ def predict_detector(image: Path, weights: Path, out_png: Path, json_path: Path 
     write_json_atomic(json_path, {
         "image": str(image), "weights": str(weights), "rotated": bool(model.config.rotated),
         "conf_threshold": float(model.postprocess.conf_threshold if conf_threshold is None else conf_threshold),
-        "objects": objects, "top": 0 if objects else None,
+        "tta": list(D4_VIEWS) if tta else None, "objects": objects, "top": 0 if objects else None,
     })
     if objects:
         o = objects[0]

@@ -8,6 +8,7 @@
 * :mod:`.decode` — confidence threshold, rotated NMS, top object.
 * :mod:`.yolo` — necks, head, ``YOLOv3`` model, config, named variants, checkpoints, ``model_info``.
 * :mod:`.weights` — darknet weight files (read/write/size).
+* :mod:`.tta` — test-time augmentation: the 8 symmetries of the top-down image, fused.
 * :mod:`.registry` — the variants as :mod:`stackgrasp.models.registry` looks them up.
 """
 
@@ -26,6 +27,7 @@ from stackgrasp.models.detection.darknet import ConvBNAct, Darknet53, DarknetTin
 from stackgrasp.models.detection.decode import YOLOPostProcessor, rotated_batched_nms, top_object
 from stackgrasp.models.detection.loss import YOLOLoss
 from stackgrasp.models.detection.target import AssignedTargets, YOLOTargetAssigner, ignore_mask, prepare_targets
+from stackgrasp.models.detection.tta import D4_VIEWS, apply_view, fuse_views, view_matrix
 from stackgrasp.models.detection.weights import (
     DarknetLoadReport,
     darknet_weights_nbytes,
@@ -47,6 +49,7 @@ from stackgrasp.models.detection.yolo import (
 )
 
 __all__ = [
+    "D4_VIEWS",
     "AssignedTargets",
     "ConvBNAct",
     "Darknet53",
@@ -69,11 +72,13 @@ __all__ = [
     "YOLOv3",
     "YOLOv3Neck",
     "YOLOv3TinyNeck",
+    "apply_view",
     "build_darknet",
     "build_yolo_model",
     "checkpoint_payload",
     "count_parameters",
     "darknet_weights_nbytes",
+    "fuse_views",
     "ignore_mask",
     "kmeans_anchors",
     "load_darknet_weights",
@@ -86,5 +91,6 @@ __all__ = [
     "scale_anchors",
     "shape_iou",
     "top_object",
+    "view_matrix",
     "write_darknet_weights",
 ]

@@ -71,7 +71,7 @@ class DetectorEvaluation:
     ``metrics``: the :class:`DetectionEvaluation`; ``ms_per_image``: model time per image
     (forward + decoding + NMS + mapping back at the model's own thresholds, batch
     ``batch_size``, over ``timing_images`` images; no disk reading, no scoring), or ``None``
-    when not measured.
+    when not measured; ``tta``: the test-time augmentation views, ``None`` without.
     """
 
     metrics: DetectionEvaluation
@@ -84,6 +84,7 @@ class DetectorEvaluation:
     timing_images: int = 0
     pred_dir: str | None = None
     gt_dir: str | None = None
+    tta: tuple[str, ...] | None = None
 
     @property
     def map(self) -> float | None:
@@ -104,7 +105,7 @@ class DetectorEvaluation:
     def to_json(self) -> dict[str, Any]:
         """``eval detections``' JSON (``map``, ``map_voc07``, ``precision``, ``recall``, ``classes`` ->
         name -> ``ap``, ``ap_voc07``, ``precision``, ``recall``, ``gt``, ...) plus ``ms_per_image``,
-        ``batch_size``, ``split``, ``split_file``, ``labels``, ``pred_dir``, ``gt_dir``."""
+        ``batch_size``, ``split``, ``split_file``, ``labels``, ``pred_dir``, ``gt_dir``, ``tta``."""
         return {
             **self.metrics.to_json(),
             "ms_per_image": self.ms_per_image,
@@ -115,6 +116,7 @@ class DetectorEvaluation:
             "labels": self.labels,
             "pred_dir": self.pred_dir,
             "gt_dir": self.gt_dir,
+            "tta": list(self.tta) if self.tta is not None else None,
         }
 
 
@@ -135,7 +137,8 @@ def _check_classes(model: YOLOv3, dataset: DotaDetectionDataset) -> list[str]:
 
 
 def _detect(
-    model: YOLOv3, dataset: DotaDetectionDataset, batch_size: int, device: torch.device | str, progress: bool
+    model: YOLOv3, dataset: DotaDetectionDataset, batch_size: int, device: torch.device | str, progress: bool,
+    tta: Sequence[str] | None = None,
 ) -> list[dict[str, np.ndarray]]:
     """Detections per image in source pixels."""
     axis_aligned = not model.config.rotated
@@ -144,7 +147,7 @@ def _detect(
     bar = tqdm(total=n, desc="detecting", unit="img", disable=not progress, leave=False)
     for start in range(0, n, batch_size):
         idx = list(range(start, min(start + batch_size, n)))
-        raw = detect_inputs(model, [dataset.input(i) for i in idx], batch_size, device)
+        raw = detect_inputs(model, [dataset.input(i) for i in idx], batch_size, device, tta)
         dets += [{**d, "boxes": to_source(d["boxes"], dataset.matrices[i], axis_aligned)} for i, d in zip(idx, raw)]
         bar.update(len(idx))
     bar.close()
@@ -152,7 +155,8 @@ def _detect(
 
 
 def time_detector(
-    model: YOLOv3, dataset: DotaDetectionDataset, batch_size: int = 1, device: torch.device | str = "cpu", images: int = 50
+    model: YOLOv3, dataset: DotaDetectionDataset, batch_size: int = 1, device: torch.device | str = "cpu", images: int = 50,
+    tta: Sequence[str] | None = None,
 ) -> float | None:
     """Milliseconds per image of forward + decoding + NMS + mapping back, at the model's own
     decoding thresholds (what a robot waits for), over the first ``images`` images after one
@@ -163,12 +167,12 @@ def time_detector(
     dev = torch.device(device)
     axis_aligned = not model.config.rotated
     inputs = [dataset.input(i) for i in range(n)]
-    detect_inputs(model, inputs[:batch_size], batch_size, dev)  # warm-up
+    detect_inputs(model, inputs[:batch_size], batch_size, dev, tta)  # warm-up
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     t0 = time.perf_counter()
     for start in range(0, n, batch_size):
-        raw = detect_inputs(model, inputs[start : start + batch_size], batch_size, dev)
+        raw = detect_inputs(model, inputs[start : start + batch_size], batch_size, dev, tta)
         for i, d in enumerate(raw, start):
             to_source(d["boxes"], dataset.matrices[i], axis_aligned)
     if dev.type == "cuda":
@@ -195,6 +199,7 @@ def evaluate_dataset(
     score_threshold: float = 0.5,
     progress: bool = False,
     timing_images: int = 0,
+    tta: Sequence[str] | None = None,
 ) -> tuple[DetectorEvaluation, list[dict[str, np.ndarray]]]:
     """Score ``model`` on an un-augmented :class:`DotaDetectionDataset`; returns the evaluation
     and the per-image detections (source pixels).
@@ -202,6 +207,7 @@ def evaluate_dataset(
     ``conf_threshold`` replaces the model's decoding threshold while scoring (a low one gives
     the whole precision-recall curve; ``None`` keeps the model's). ``timing_images > 0`` also
     measures ``ms_per_image`` (:func:`time_detector`, at the model's own thresholds).
+    ``tta``: test-time augmentation views (:func:`~stackgrasp.models.detection.inference.detect_inputs`).
     """
     if labels not in LABEL_MODES:
         raise StackgraspError(f"labels must be 'top' or 'full', got {labels!r}")
@@ -211,8 +217,8 @@ def evaluate_dataset(
         raise StackgraspError(f"dataset input size {dataset.input_size} != model input size {model.config.input_size}")
     names = _check_classes(model, dataset)
     with decoding(model, conf_threshold):
-        dets = _detect(model, dataset, batch_size, device, progress)
-    ms = time_detector(model, dataset, batch_size, device, timing_images)
+        dets = _detect(model, dataset, batch_size, device, progress, tta)
+    ms = time_detector(model, dataset, batch_size, device, timing_images, tta)
     metrics = evaluate_detections(
         _class_detections(dataset.ids, dets, names),
         ground_truth_of(dataset, not model.config.rotated),
@@ -234,6 +240,7 @@ def evaluate_dataset(
         labels=labels,
         image_ids=tuple(dataset.ids),
         timing_images=min(timing_images, dataset.num_images) if ms is not None else 0,
+        tta=tuple(tta) if tta is not None else None,
     )
     return ev, dets
 
@@ -281,6 +288,7 @@ def evaluate_detector(
     score_threshold: float = 0.5,
     progress: bool = False,
     timing_images: int = 50,
+    tta: Sequence[str] | None = None,
 ) -> DetectorEvaluation:
     """Run ``model`` on ``split`` of a DOTA-layout folder and score it (module docstring).
 
@@ -295,6 +303,8 @@ def evaluate_detector(
         conf_threshold: decoding threshold while scoring (``None``: the model's own).
         timing_images: ``ms_per_image`` is measured on this many images (0: not measured)
             at the model's own decoding thresholds, after the scoring pass.
+        tta: test-time augmentation views (e.g. :data:`~stackgrasp.models.detection.tta.D4_VIEWS`);
+            ``None``: the images as they are.
     """
     dataset = DotaDetectionDataset(
         data_dir, split, model.config.input_size, classes=model.class_names, labels=labels,
@@ -303,7 +313,7 @@ def evaluate_detector(
     model = model.to(device)
     ev, dets = evaluate_dataset(
         model, dataset, labels, batch_size, device, conf_threshold, iou_threshold, score_threshold, progress,
-        timing_images,
+        timing_images, tta,
     )
     if pred_dir is None:
         return ev

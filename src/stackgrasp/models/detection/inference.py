@@ -17,6 +17,7 @@ import torch
 
 from stackgrasp.data.detection import corners_to_boxes, letterbox, transform_corners
 from stackgrasp.geometry import rbox_to_corners
+from stackgrasp.models.detection.tta import apply_view, check_views, fuse_views
 from stackgrasp.models.detection.yolo import YOLOv3
 
 __all__ = ["decoding", "detect_inputs", "draw_detections", "predict_objects", "preprocess", "to_source"]
@@ -62,24 +63,45 @@ def decoding(model: YOLOv3, conf_threshold: float | None = None, pre_nms_top_k: 
 
 @torch.no_grad()
 def detect_inputs(
-    model: YOLOv3, inputs: Sequence[torch.Tensor], batch_size: int = 8, device: torch.device | str = "cpu"
+    model: YOLOv3,
+    inputs: Sequence[torch.Tensor],
+    batch_size: int = 8,
+    device: torch.device | str = "cpu",
+    tta: Sequence[str] | None = None,
 ) -> list[dict[str, np.ndarray]]:
-    """Run ``model`` (eval mode, restored after) on preprocessed inputs ``(3, S, S)``; boxes in input pixels."""
+    """Run ``model`` (eval mode, restored after) on preprocessed inputs ``(3, S, S)``; boxes in input pixels.
+
+    ``tta``: views of :data:`~stackgrasp.models.detection.tta.D4_VIEWS` to run and fuse
+    (:func:`~stackgrasp.models.detection.tta.fuse_views`); ``None`` runs the input as it is.
+    """
+    views = check_views(tta) if tta is not None else ("identity",)
     was_training = model.training
     model.eval()
     out: list[dict[str, np.ndarray]] = []
     try:
         for start in range(0, len(inputs), batch_size):
             x = torch.stack(list(inputs[start : start + batch_size])).to(device)
-            for det in model(x):
-                out.append({
-                    "boxes": det["boxes"].double().cpu().numpy(),
-                    "scores": det["scores"].float().cpu().numpy(),
-                    "labels": det["labels"].long().cpu().numpy(),
-                })
+            per_view = [[_numpy(det) for det in model(apply_view(x, v))] for v in views]
+            if tta is None:
+                out += per_view[0]
+                continue
+            size, axis_aligned = x.shape[-1], not model.config.rotated
+            pp = model.postprocess
+            for i in range(x.shape[0]):
+                fused = fuse_views([pv[i] for pv in per_view], views, size, axis_aligned, max_detections=pp.max_detections)
+                keep = fused["scores"] >= pp.conf_threshold  # a box seen in few views scores below it
+                out.append({k: v[keep] for k, v in fused.items()})
     finally:
         model.train(was_training)
     return out
+
+
+def _numpy(det: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    return {
+        "boxes": det["boxes"].double().cpu().numpy(),
+        "scores": det["scores"].float().cpu().numpy(),
+        "labels": det["labels"].long().cpu().numpy(),
+    }
 
 
 def predict_objects(
@@ -88,15 +110,17 @@ def predict_objects(
     batch_size: int = 8,
     device: torch.device | str = "cpu",
     conf_threshold: float | None = None,
+    tta: Sequence[str] | None = None,
 ) -> list[dict[str, np.ndarray]]:
-    """Detections (module docstring) of ``images`` (``(H, W, 3)`` RGB), in source pixels."""
+    """Detections (module docstring) of ``images`` (``(H, W, 3)`` RGB), in source pixels;
+    ``tta``: test-time augmentation views (:func:`detect_inputs`)."""
     size = model.config.input_size
     axis_aligned = not model.config.rotated
     out: list[dict[str, np.ndarray]] = []
     with decoding(model, conf_threshold):
         for start in range(0, len(images), batch_size):
             chunk = [preprocess(im, size) for im in images[start : start + batch_size]]
-            dets = detect_inputs(model, [c[0] for c in chunk], batch_size, device)
+            dets = detect_inputs(model, [c[0] for c in chunk], batch_size, device, tta)
             for (_, m), d in zip(chunk, dets):
                 out.append({**d, "boxes": to_source(d["boxes"], m, axis_aligned)})
     return out
