@@ -114,12 +114,21 @@ def test_two_workers_give_the_same_output_as_one(sim3, tmp_path):
     assert files(out) == files(sim3[0])
 
 
+def test_first_scene_continues_the_dataset_in_another_folder(sim3, tmp_path):
+    out = tmp_path / "more"
+    result = run("simulate", "--out", out, "--scenes", "1", "--first-scene", "2", "--max-objects", "3", "--seed", "5", "--no-progress")
+    assert "1 generated (1 stacked" in result.output
+    made = files(out / "images")
+    assert list(made) == ["00002.png"] and made["00002.png"] == files(sim3[0] / "images")["00002.png"]
+
+
 def test_simulate_bad_arguments(tmp_path):
     out = tmp_path / "x"
     fails("simulate", "--out", out, "--scenes", "-1", match="--scenes must be at least 1, got -1")
     fails("simulate", "--out", out, "--scenes", "0", match="--scenes must be at least 1")
     fails("simulate", "--out", out, "--scenes", "3", "--workers", "0", match="--workers must be at least 1")
     fails("simulate", "--out", out, "--scenes", "3", "--seed", "-2", match="--seed")
+    fails("simulate", "--out", out, "--scenes", "3", "--first-scene", "-1", match="--first-scene must be non-negative")
     fails("simulate", "--out", out, "--kinds", "1,2", match="--kinds: expected three counts")
     fails("simulate", "--out", out, "--kinds", "a,b,c", match="--kinds")
     fails("simulate", "--out", out, "--kinds", "0,0,0", match="--kinds")

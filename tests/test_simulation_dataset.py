@@ -73,6 +73,19 @@ def test_simulate_dataset_writes_readable_files_and_resumes(tmp_path):
         simulate_dataset(out, scenes=2, seed=11, kind_mix=(0, 1, 1), scene_config=SMALL, render_config=RenderConfig(depth_noise=True), progress=False)
 
 
+def test_first_scene_makes_the_continuation_of_a_dataset(tmp_path):
+    """Scenes 1.. of seed 11 in a second folder are those a longer dataset would hold, with the same ids."""
+    whole, more = tmp_path / "whole", tmp_path / "more"
+    simulate_dataset(whole, scenes=2, seed=11, kind_mix=(0, 1, 1), scene_config=SMALL, progress=False)
+    summary = simulate_dataset(more, scenes=1, seed=11, kind_mix=(0, 1, 1), scene_config=SMALL, progress=False, first=1)
+    assert summary["generated"] == 1 and summary["stacked"] == 1  # index 1 of the cycle (scattered, stacked)
+    assert sorted(p.name for p in (more / "images").iterdir()) == ["00001.png"]
+    assert (more / "images" / "00001.png").read_bytes() == (whole / "images" / "00001.png").read_bytes()
+    assert (more / "labelTxt" / "00001.txt").read_text() == (whole / "labelTxt" / "00001.txt").read_text()
+    with pytest.raises(ValueError, match="first"):
+        simulate_dataset(more, scenes=1, seed=11, kind_mix=(0, 1, 1), scene_config=SMALL, progress=False, first=-1)
+
+
 def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="workers"):
         simulate_dataset(tmp_path, scenes=1, workers=0, progress=False)

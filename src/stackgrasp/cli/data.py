@@ -119,6 +119,9 @@ def data_group() -> None:
               help="Exact scene counts per kind 'single,scattered,stacked', e.g. 200,200,800 (then --scenes may be left out).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Dataset seed (scene i depends only on seed and i).")
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes (the output does not depend on it).")
+@click.option("--first-scene", type=int, default=0, show_default=True,
+              help="Index of the first scene: --first-scene 1200 --scenes 1200 makes the scenes 1200-2399 of the "
+                   "same seed (ids 01200...), a second training folder whose ids do not collide with the first.")
 @click.option("--min-objects", type=int, default=2, show_default=True, help="Fewest objects in a scattered or stacked scene.")
 @click.option("--max-objects", type=int, default=8, show_default=True, help="Most objects in a scattered or stacked scene.")
 @click.option("--top-layer-threshold", type=float, default=0.97, show_default=True,
@@ -136,7 +139,7 @@ def data_group() -> None:
               help="Share of scenes (per kind) in splits/val.txt; the split is seeded with --seed.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar (stderr).")
 def simulate_cmd(
-    out_dir: Path, scenes: int | None, kinds_text: str | None, seed: int, workers: int, min_objects: int,
+    out_dir: Path, scenes: int | None, kinds_text: str | None, seed: int, workers: int, first_scene: int, min_objects: int,
     max_objects: int, top_layer_threshold: float, depth_noise: bool, light_jitter: bool, float_depth: bool,
     grasps: bool, grasp_trials: int | None, grasp_mode: str, val_fraction: float, progress: bool,
 ) -> None:
@@ -174,6 +177,7 @@ def simulate_cmd(
     _check(scenes >= 1, f"--scenes must be at least 1, got {scenes}")
     _check(workers >= 1, f"--workers must be at least 1, got {workers}")
     _check(seed >= 0, f"--seed must be non-negative, got {seed}")
+    _check(first_scene >= 0, f"--first-scene must be non-negative, got {first_scene}")
     _check(1 <= min_objects <= max_objects <= len(CATALOGUE),
            f"--min-objects/--max-objects: need 1 <= min <= max <= {len(CATALOGUE)}, got {min_objects}, {max_objects}")
     _check(0.0 < top_layer_threshold <= 1.0, f"--top-layer-threshold must be in (0, 1], got {top_layer_threshold}")
@@ -194,7 +198,7 @@ def simulate_cmd(
     t0 = time.perf_counter()
     summary = simulate_dataset(
         out_dir, scenes=scenes, workers=workers, seed=seed, kind_mix=kind_mix, scene_config=scene_config,
-        render_config=render_config, grasp_config=grasp_config, progress=progress,
+        render_config=render_config, grasp_config=grasp_config, progress=progress, first=first_scene,
     )
     seconds = time.perf_counter() - t0
     generated = summary["generated"]

@@ -318,12 +318,16 @@ def simulate_dataset(
     grasp_config: GraspConfig | None = None,
     progress: bool = True,
     on_scene: Callable[[int], None] | None = None,
+    first: int = 0,
 ) -> dict[str, Any]:
-    """Generate scenes ``0 .. scenes-1`` into ``out_dir``; finished scenes are kept (resumable).
+    """Generate scenes ``first .. first+scenes-1`` into ``out_dir``; finished scenes are kept (resumable).
 
     Args:
         out_dir: dataset folder (created).
         scenes: number of scenes (default 1200 = 200 single + 200 scattered + 800 stacked).
+        first: index of the first scene. Scene ``i`` depends only on ``seed`` and ``i``, so
+            ``first=1200`` makes the scenes a 2400-scene dataset would add to a 1200-scene one,
+            with ids that do not collide with it (a second training folder).
         workers: worker processes (1 = in this process). The output does not depend on it.
         seed: dataset seed.
         kind_mix: proportions of (single, scattered, stacked) scenes.
@@ -343,6 +347,8 @@ def simulate_dataset(
         raise ValueError(f"simulate_dataset: scenes must be >= 0, got {scenes}")
     if workers < 1:
         raise ValueError(f"simulate_dataset: workers must be >= 1, got {workers}")
+    if first < 0:
+        raise ValueError(f"simulate_dataset: first must be >= 0, got {first}")
     scfg = scene_config or SceneConfig()
     rcfg = render_config or RenderConfig()
     kind_for_index(0, kind_mix)  # validates
@@ -363,7 +369,7 @@ def simulate_dataset(
             )
     _atomic_bytes(meta, (json.dumps(settings, indent=1) + "\n").encode())
 
-    todo = [i for i in range(scenes) if not _scene_done(out, i)]
+    todo = [i for i in range(first, first + scenes) if not _scene_done(out, i)]
     summary: dict[str, Any] = {"scenes": scenes, "generated": 0, "skipped": scenes - len(todo), "objects": 0, "top_layer": 0}
     summary.update({k: 0 for k in SCENE_KINDS})
     bar = None
