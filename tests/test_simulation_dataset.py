@@ -71,6 +71,10 @@ def test_simulate_dataset_writes_readable_files_and_resumes(tmp_path):
         simulate_dataset(out, scenes=2, seed=12, kind_mix=(0, 1, 1), scene_config=SMALL, progress=False)
     with pytest.raises(StackgraspError, match="other settings"):
         simulate_dataset(out, scenes=2, seed=11, kind_mix=(0, 1, 1), scene_config=SMALL, render_config=RenderConfig(depth_noise=True), progress=False)
+    # the retry budget is not a scene setting: a dataset resumes with another one
+    more_tries = SceneConfig(max_objects=3, max_attempts=SMALL.max_attempts + 5)
+    summary = simulate_dataset(out, scenes=2, seed=11, kind_mix=(0, 1, 1), scene_config=more_tries, progress=False)
+    assert summary["skipped"] == 2
 
 
 def test_first_scene_makes_the_continuation_of_a_dataset(tmp_path):

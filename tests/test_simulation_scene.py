@@ -111,3 +111,15 @@ def test_small_pile_that_settled_side_by_side_is_rebuilt_narrower():
     assert scene.kind == "stacked" and len(objects) == 2
     ids = {o["instance_id"] for o in objects}
     assert any(set(o["rests_on"]) & ids for o in objects)  # one object really rests on the other
+
+
+def test_two_object_pile_that_needs_more_than_12_attempts():
+    """Scene 1624 of seed 0 (2 objects, stacked) failed all 12 attempts of the old budget,
+    stopping `data simulate --first-scene 1200`; the budget is now 40."""
+    with pytest.raises(SceneGenerationError, match="12 attempts"):
+        simulate_scene(1624, seed=0, scene_config=SceneConfig(max_attempts=12))
+    scene = simulate_scene(1624, seed=0)
+    objects = scene.record["objects"]
+    assert scene.kind == "stacked" and len(objects) == 2
+    ids = {o["instance_id"] for o in objects}
+    assert any(set(o["rests_on"]) & ids for o in objects)

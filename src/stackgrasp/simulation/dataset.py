@@ -300,6 +300,14 @@ def _settings(seed: int, kind_mix: tuple[int, int, int], scfg: SceneConfig, rcfg
     }
 
 
+def _comparable(key: str, value: Any) -> Any:
+    """A ``dataset.json`` setting as compared on resume: the scene retry budget does not change
+    any scene that was made (see ``SceneConfig.max_attempts``), so it may differ."""
+    if key == "scene_config" and isinstance(value, dict):
+        return {k: v for k, v in value.items() if k != "max_attempts"}
+    return value
+
+
 def _work(args: tuple) -> tuple[int, str, int, int]:
     index, seed, kind_mix, scfg, rcfg, gcfg, out_dir = args
     scene = simulate_scene(index, seed, None, scfg, rcfg, kind_mix, grasp_config=gcfg)
@@ -361,7 +369,7 @@ def simulate_dataset(
             old = json.loads(meta.read_text())
         except ValueError as err:
             raise StackgraspError(f"{meta}: not valid JSON ({err}); remove it or choose another folder") from None
-        differ = [k for k in settings if k not in ("generator",) and old.get(k) != settings[k]]
+        differ = [k for k in settings if k not in ("generator",) and _comparable(k, old.get(k)) != _comparable(k, settings[k])]
         if differ:
             raise StackgraspError(
                 f"{out}: holds a dataset made with other settings ({', '.join(differ)}); "

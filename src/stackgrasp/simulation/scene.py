@@ -62,7 +62,10 @@ class SceneConfig:
         scale_jitter, color_jitter: per-scene appearance variation (see ``sample_appearance``).
         scatter_margin: gap between footprints of objects of a ``scattered`` scene.
         max_replacements: how many escaped objects may be replaced before the scene is retried.
-        max_attempts: how many times a scene is rebuilt before giving up.
+        max_attempts: how many times a scene is rebuilt before giving up. A retry budget, not a
+            setting of the scene: attempt ``k`` draws the same numbers whatever the budget, so a
+            scene made within fewer attempts is the same with a larger one (a 2-object pile of
+            seed 0 needed more than 12: scene 1624).
     """
 
     time_step: float = 1.0 / 240.0
@@ -81,7 +84,7 @@ class SceneConfig:
     color_jitter: float = 0.05
     scatter_margin: float = 0.01
     max_replacements: int = 16
-    max_attempts: int = 12
+    max_attempts: int = 40
 
     def __post_init__(self) -> None:
         if not (1 <= self.min_objects <= self.max_objects <= len(CATALOGUE)):
