@@ -120,6 +120,13 @@ def test_first_scene_continues_the_dataset_in_another_folder(sim3, tmp_path):
     assert "1 generated (1 stacked" in result.output
     made = files(out / "images")
     assert list(made) == ["00002.png"] and made["00002.png"] == files(sim3[0] / "images")["00002.png"]
+    # resuming it needs the same first scene: without it, scenes 0.. would be added beside scene 2
+    fails("simulate", "--out", out, "--scenes", "1", "--max-objects", "3", "--seed", "5", "--no-progress",
+          match="holds scenes 2-2, so it resumes from first scene 2, not 0 (--first-scene 2)")
+    assert list(files(out / "images")) == ["00002.png"]
+    again = run("simulate", "--out", out, "--scenes", "1", "--first-scene", "2", "--max-objects", "3", "--seed", "5",
+                "--no-progress")
+    assert "0 generated, 1 skipped" in again.output
 
 
 def test_simulate_bad_arguments(tmp_path):

@@ -121,7 +121,8 @@ def data_group() -> None:
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes (the output does not depend on it).")
 @click.option("--first-scene", type=int, default=0, show_default=True,
               help="Index of the first scene: --first-scene 1200 --scenes 1200 makes the scenes 1200-2399 of the "
-                   "same seed (ids 01200...), a second training folder whose ids do not collide with the first.")
+                   "same seed (ids 01200...), a second training folder whose ids do not collide with the first. "
+                   "Resume such a folder with the same --first-scene.")
 @click.option("--min-objects", type=int, default=2, show_default=True, help="Fewest objects in a scattered or stacked scene.")
 @click.option("--max-objects", type=int, default=8, show_default=True, help="Most objects in a scattered or stacked scene.")
 @click.option("--top-layer-threshold", type=float, default=0.97, show_default=True,

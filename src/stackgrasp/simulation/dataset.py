@@ -349,7 +349,8 @@ def simulate_dataset(
         scenes, ``objects``, ``top_layer``.
 
     Raises:
-        StackgraspError: if ``out_dir`` holds a dataset made with other settings.
+        StackgraspError: if ``out_dir`` holds a dataset made with other settings, or whose
+            first scene is not ``first`` (a resume must name the same first scene).
     """
     if scenes < 0:
         raise ValueError(f"simulate_dataset: scenes must be >= 0, got {scenes}")
@@ -374,6 +375,12 @@ def simulate_dataset(
             raise StackgraspError(
                 f"{out}: holds a dataset made with other settings ({', '.join(differ)}); "
                 "use the same settings to resume it, or another folder"
+            )
+        made = [int(f.stem) for f in (out / "scenes").glob("*.json") if f.stem.isdigit()]
+        if made and min(made) != first:
+            raise StackgraspError(
+                f"{out}: holds scenes {min(made)}-{max(made)}, so it resumes from first scene {min(made)}, not "
+                f"{first} (--first-scene {min(made)}); to add scenes, keep the first scene and raise the count"
             )
     _atomic_bytes(meta, (json.dumps(settings, indent=1) + "\n").encode())
 
