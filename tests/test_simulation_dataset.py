@@ -88,7 +88,7 @@ def test_first_scene_makes_the_continuation_of_a_dataset(tmp_path):
     assert (more / "labelTxt" / "00001.txt").read_text() == (whole / "labelTxt" / "00001.txt").read_text()
     with pytest.raises(ValueError, match="first"):
         simulate_dataset(more, scenes=1, seed=11, kind_mix=(0, 1, 1), scene_config=SMALL, progress=False, first=-1)
-    # a resume names the same first scene; extending the whole dataset keeps its first scene
+    # a resume names the folder's own first scene: no scenes 0.. beside scene 1, no scene 2 added to 0-1 by first=2
     with pytest.raises(StackgraspError, match="holds scenes 1-1, so it resumes from first scene 1, not 0"):
         simulate_dataset(more, scenes=1, seed=11, kind_mix=(0, 1, 1), scene_config=SMALL, progress=False)
     with pytest.raises(StackgraspError, match="holds scenes 0-1, so it resumes from first scene 0, not 2"):
