@@ -32,7 +32,7 @@ from stackgrasp.models.grasp.detector import (
     load_grasp_model,
 )
 from stackgrasp.models.grasp.head import GraspHead
-from stackgrasp.models.grasp.loss import GraspLoss
+from stackgrasp.models.grasp.loss import GraspLoss, quality_targets
 from stackgrasp.models.grasp.matcher import GraspMatcher
 from stackgrasp.models.grasp.postprocess import GraspPostProcessor
 
@@ -296,6 +296,61 @@ def test_loss_without_any_ground_truth_is_zero_and_differentiable():
     assert torch.isfinite(offsets.grad).all() and torch.isfinite(logits.grad).all()
 
 
+def test_quality_targets_by_hand():
+    gt = torch.tensor([[50.0, 50.0, 20.0, 10.0, 0.0], [50.0, 50.0, 40.0, 10.0, 90.0]])
+    grasps = torch.tensor(
+        [
+            [50.0, 50.0, 20.0, 10.0, 0.0],  # identical to gt 0 -> 1
+            [55.0, 50.0, 20.0, 10.0, 180.0],  # 180 = 0 mod 180, 5 px shift along w: 150 / 250 = 0.6
+            [50.0, 50.0, 20.0, 10.0, 45.0],  # 45 deg from both: no label within 30 deg -> 0
+            [50.0, 50.0, 40.0, 10.0, 80.0],  # only gt 1 is within 30 deg: its IoU, not gt 0's
+            [float("nan"), 50.0, 20.0, 10.0, 0.0],  # not finite -> 0
+            [50.0, 50.0, 0.0, 10.0, 0.0],  # degenerate -> 0
+        ]
+    )
+    q = quality_targets(grasps, gt)
+    iou_3 = float(rbox_iou(grasps[3:4].numpy(), gt[1:2].numpy())[0, 0])
+    assert q.dtype == torch.float32 and q.shape == (6,)
+    assert torch.allclose(q, torch.tensor([1.0, 0.6, 0.0, iou_3, 0.0, 0.0]), atol=1e-6)
+    assert 0.5 < iou_3 < 1.0
+    assert torch.equal(quality_targets(grasps, torch.zeros((0, 5))), torch.zeros(6))
+    # the Cornell threshold is strict, as in grasp_correct: exactly 30 deg away does not count
+    assert float(quality_targets(torch.tensor([[50.0, 50.0, 20.0, 10.0, 30.0]]), gt[:1])[0]) == 0.0
+
+
+def test_loss_quality_term_by_hand():
+    anchors = torch.tensor([[8.0, 8.0, 10.0, 10.0, 0.0], [8.0, 8.0, 10.0, 10.0, 60.0], [24.0, 8.0, 10.0, 10.0, 0.0]])
+    gt = torch.tensor([[8.0, 8.0, 10.0, 10.0, 0.0]])
+    offsets = torch.zeros(1, 3, 5)
+    offsets[0, 2, 0] = -1.0  # anchor 2 decodes onto the label (x 24 - 10 = 14): IoU 4 / 16
+    logits = torch.tensor([[[0.0, 1.0], [0.0, 0.5], [0.0, 0.0]]])
+    quality = torch.tensor([[0.3, -0.2, 0.1]], requires_grad=True)
+    m = torch.tensor([0, -1, -1])  # N = 1, both unmatched anchors are hard negatives
+    loss = GraspLoss(GraspBoxCoder(6), quality_weight=2.0)
+    out = loss(offsets, logits, anchors, [m], [gt], quality)
+    # targets: anchor 0 is the label (1); anchor 1 is 60 deg off (0); anchor 2 overlaps 4 of 10 px
+    target = torch.tensor([1.0, 0.0, 0.25])
+    expected = F.binary_cross_entropy_with_logits(quality.detach()[0], target, reduction="sum")
+    assert torch.allclose(out["loss_quality"], expected, atol=1e-6)
+    assert torch.allclose(out["loss"], out["loss_cls"] + 10 * out["loss_reg"] + 2.0 * expected, atol=1e-5)
+    out["loss"].backward()
+    assert torch.allclose(quality.grad[0], 2.0 * (torch.sigmoid(quality.detach()[0]) - target), atol=1e-6)
+    # no quality logits: the term is 0 and the loss is the paper's
+    plain = loss(offsets, logits, anchors, [m], [gt])
+    assert float(plain["loss_quality"]) == 0.0
+    assert torch.allclose(plain["loss"], out["loss_cls"] + 10 * out["loss_reg"], atol=1e-6)
+
+
+def test_loss_quality_without_ground_truth_is_zero_and_differentiable():
+    quality = torch.randn(2, 6, requires_grad=True)
+    anchors = torch.tensor([[8.0, 8.0, 10.0, 10.0, 0.0]] * 6)
+    none = torch.full((6,), -1)
+    out = GraspLoss(GraspBoxCoder(6))(torch.zeros(2, 6, 5), torch.zeros(2, 6, 2), anchors, [none, none], [torch.zeros((0, 5))] * 2, quality)
+    assert float(out["loss"].detach()) == 0.0
+    out["loss"].backward()
+    assert torch.equal(quality.grad, torch.zeros(2, 6))
+
+
 # ---------------------------------------------------------------------------------- head
 
 
@@ -307,7 +362,8 @@ def test_head_flatten_matches_anchor_order():
     for (ay, ax, aa, j) in [(0, 0, 0, 0), (1, 2, 1, 4), (1, 3, 2, 6), (0, 3, 2, 5), (1, 0, 1, 2)]:
         raw = torch.zeros(2, 7 * a, h, w)
         raw[1, 7 * aa + j, ay, ax] = 1.0
-        offsets, logits = head.flatten(raw)
+        offsets, logits, quality = head.flatten(raw)
+        assert quality is None
         assert offsets.shape == (2, h * w * a, 5) and logits.shape == (2, h * w * a, 2)
         both = torch.cat([offsets, logits], -1)
         flat = (ay * w + ax) * a + aa
@@ -316,11 +372,29 @@ def test_head_flatten_matches_anchor_order():
         assert torch.allclose(anchors[flat], torch.tensor([8 * ax + 4.0, 8 * ay + 4.0, 10.0, 5.0, 60.0 * aa]))
 
 
+def test_head_with_quality_adds_one_channel_per_anchor_in_order():
+    a, h, w = 2, 2, 3
+    head = GraspHead(in_channels=5, num_anchors=a, mid_channels=8, quality=True)
+    assert head(torch.zeros(1, 5, h, w)).shape == (1, 8 * a, h, w)
+    raw = torch.zeros(1, 8 * a, h, w)
+    raw[0, 8 * 1 + 7, 1, 2] = 3.0  # quality of anchor slot 1 in cell (1, 2)
+    raw[0, 8 * 1 + 6, 1, 2] = 2.0  # its graspable logit
+    offsets, logits, quality = head.flatten(raw)
+    flat = (1 * w + 2) * a + 1
+    assert quality.shape == (1, h * w * a)
+    assert torch.nonzero(quality).tolist() == [[0, flat]] and float(quality[0, flat]) == 3.0
+    assert torch.nonzero(logits).tolist() == [[0, flat, 1]] and not offsets.any()
+    # the quality logit starts at 0 (q = 0.5) and the class prior is unchanged
+    _, logits0, quality0 = head.flatten(head(torch.zeros(1, 5, h, w)))
+    assert torch.equal(quality0, torch.zeros(1, h * w * a))
+    assert torch.allclose(logits0.softmax(-1)[..., 1], torch.full((1, h * w * a), 0.01), atol=1e-6)
+
+
 def test_head_shapes_and_prior():
     head = GraspHead(in_channels=16, num_anchors=18, mid_channels=32, prior=0.01)
     raw = head(torch.randn(2, 16, 3, 5))
     assert raw.shape == (2, 126, 3, 5)
-    _, logits = head.flatten(head(torch.zeros(1, 16, 3, 5)))
+    _, logits, _ = head.flatten(head(torch.zeros(1, 16, 3, 5)))
     # zero features: outputs are the biases; graspable probability = prior, offsets 0
     assert torch.allclose(logits.softmax(-1)[..., 1], torch.full((1, 270), 0.01), atol=1e-6)
 
@@ -353,6 +427,41 @@ def test_postprocess_decodes_nms_and_sorts():
     out = post2(offsets.repeat(2, 1, 1), logits.repeat(2, 1, 1), anchors)
     assert len(out) == 2 and out[1]["grasps"].shape == (1, 5)
     assert torch.allclose(out[1]["scores"], torch.tensor([0.95]))
+
+
+def test_postprocess_ranks_by_probability_times_quality():
+    anchors = torch.tensor([[10.0, 10.0, 20.0, 10.0, 0.0], [60.0, 60.0, 20.0, 10.0, 90.0]])
+    offsets = torch.zeros(1, 2, 5)
+    probs = torch.tensor([0.9, 0.8])
+    logits = torch.stack([torch.zeros(2), torch.log(probs / (1 - probs))], -1)[None]
+    q = torch.tensor([0.2, 0.9])
+    quality = torch.log(q / (1 - q))[None]
+    (det,) = GraspPostProcessor(GraspBoxCoder(6), quality_power=0.5)(offsets, logits, anchors, quality)
+    # sqrt(0.8 * 0.9) = 0.849 beats sqrt(0.9 * 0.2) = 0.424: the better-localised grasp goes first
+    assert torch.allclose(det["scores"], torch.tensor([math.sqrt(0.72), math.sqrt(0.18)]), atol=1e-6)
+    assert torch.allclose(det["grasps"][0], anchors[1])
+    # quality_power 0 is the paper's ranking by graspable probability alone
+    (plain,) = GraspPostProcessor(GraspBoxCoder(6), quality_power=0.0)(offsets, logits, anchors, quality)
+    assert torch.allclose(plain["scores"], probs) and torch.allclose(plain["grasps"][0], anchors[0])
+
+
+def test_quality_model_trains_round_trips_and_checks_its_power(tmp_path):
+    torch.manual_seed(0)
+    model = tiny_model(quality=True)
+    x = torch.rand(1, 3, 64, 64)
+    assert model.raw_forward(x).shape == (1, 8 * 18, 4, 4)
+    model.train()
+    out = model(x, [torch.tensor([[20.0, 24.0, 20.0, 8.0, 30.0]])])
+    assert float(out["loss_quality"]) > 0 and torch.isfinite(out["loss"])
+    model.eval()
+    path = tmp_path / "q.pt"
+    torch.save(checkpoint_payload(model), path)
+    loaded = load_grasp_model(path)
+    assert loaded.config.quality and loaded.head.has_quality
+    with torch.no_grad():
+        assert torch.equal(loaded(x)[0]["scores"], model(x)[0]["scores"])
+    with pytest.raises(StackgraspError, match="quality_power"):
+        tiny_model(quality=True, quality_power=1.5)
 
 
 # ------------------------------------------------------------------------------ detector

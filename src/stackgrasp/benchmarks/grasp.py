@@ -25,8 +25,8 @@ def measure_grasp_latency(model: GraspDetector, name: str, source_hw: tuple[int,
     fwd = time_call("forward", lambda: model.raw_forward(x), repeats)
 
     def decode():
-        offsets, logits = model.head.flatten(raw)
-        return model.postprocess(offsets, logits, model.anchors_for(raw))
+        offsets, logits, quality = model.head.flatten(raw)
+        return model.postprocess(offsets, logits, model.anchors_for(raw), quality)
 
     dec = time_call("decode+nms", decode, repeats)
     xn = (x - model.pixel_mean) / model.pixel_std

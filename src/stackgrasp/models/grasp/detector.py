@@ -52,6 +52,11 @@ class GraspModelConfig:
     nms_threshold: float = 0.3
     pre_nms_top_k: int = 100  # best anchors decoded and passed to NMS (300 makes NMS ~25x slower)
     max_detections: int = 20
+    # not in the paper: a per-anchor localisation-quality logit trained to predict the IoU of the
+    # decoded grasp; candidates are ranked by p ** (1 - quality_power) * q ** quality_power
+    quality: bool = False
+    quality_weight: float = 1.0
+    quality_power: float = 0.5
     pixel_mean: list[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
     pixel_std: list[float] = field(default_factory=lambda: [0.25, 0.25, 0.25])
 
@@ -76,6 +81,8 @@ class GraspModelConfig:
             )
         if self.input_size % self.feature_stride:
             raise StackgraspError(f"input_size {self.input_size} must be a multiple of feature_stride {self.feature_stride}")
+        if not 0.0 <= self.quality_power <= 1.0:
+            raise StackgraspError(f"quality_power must be in [0, 1], got {self.quality_power}")
 
 
 #: The named variants of ``stackgrasp model info`` / ``--model``.
@@ -101,12 +108,22 @@ class GraspDetector(nn.Module):
         self.config = config
         self.backbone = build_backbone(config.backbone, config.in_channels, config.feature_stride, pretrained_backbone)
         self.anchor_generator = OrientedAnchorGenerator(config.anchor_sizes, config.num_angles)
-        self.head = GraspHead(self.backbone.out_channels, self.anchor_generator.num_anchors_per_cell, config.head_channels)
+        self.head = GraspHead(
+            self.backbone.out_channels,
+            self.anchor_generator.num_anchors_per_cell,
+            config.head_channels,
+            quality=config.quality,
+        )
         self.box_coder = GraspBoxCoder(config.num_angles)
         self.matcher = GraspMatcher(config.angle_threshold)
-        self.loss_fn = GraspLoss(self.box_coder, config.neg_ratio, config.reg_weight)
+        self.loss_fn = GraspLoss(self.box_coder, config.neg_ratio, config.reg_weight, quality_weight=config.quality_weight)
         self.postprocess = GraspPostProcessor(
-            self.box_coder, config.score_threshold, config.nms_threshold, config.pre_nms_top_k, config.max_detections
+            self.box_coder,
+            config.score_threshold,
+            config.nms_threshold,
+            config.pre_nms_top_k,
+            config.max_detections,
+            quality_power=config.quality_power,
         )
         self.register_buffer("pixel_mean", torch.tensor(config.pixel_mean).view(1, -1, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(config.pixel_std).view(1, -1, 1, 1), persistent=False)
@@ -116,7 +133,7 @@ class GraspDetector(nn.Module):
         return self.backbone.stride
 
     def raw_forward(self, images: torch.Tensor) -> torch.Tensor:
-        """``(B, C, H, W)`` in ``[0, 1]`` -> raw head output ``(B, 7A, H/s, W/s)``."""
+        """``(B, C, H, W)`` in ``[0, 1]`` -> raw head output ``(B, 7A, H/s, W/s)`` (``8A`` with quality)."""
         if images.ndim != 4 or images.shape[1] != self.config.in_channels:
             raise StackgraspError(
                 f"expected images (B, {self.config.in_channels}, H, W) for channels={self.config.channels!r}, "
@@ -134,14 +151,14 @@ class GraspDetector(nn.Module):
 
     def forward(self, images: torch.Tensor, targets: list[torch.Tensor] | None = None):
         raw = self.raw_forward(images)
-        offsets, logits = self.head.flatten(raw)
+        offsets, logits, quality = self.head.flatten(raw)
         anchors = self.anchors_for(raw)
         if self.training:
             if targets is None:
                 raise StackgraspError("GraspDetector in train mode needs targets")
             matches = self.match((raw.shape[-2], raw.shape[-1]), targets)
-            return self.loss_fn(offsets, logits, anchors, matches, targets)
-        return self.postprocess(offsets, logits, anchors)
+            return self.loss_fn(offsets, logits, anchors, matches, targets, quality)
+        return self.postprocess(offsets, logits, anchors, quality)
 
 
 def build_grasp_model(

@@ -12,8 +12,9 @@ class GraspPostProcessor:
     """Keeps the ``pre_nms_top_k`` best anchors, decodes them, drops scores below
     ``score_threshold``, runs rotated NMS at ``nms_threshold`` and keeps ``max_detections``.
 
-    Returns per image ``{'grasps': (n, 5), 'scores': (n,)}`` sorted by descending graspable
-    probability; the first grasp is the one to execute.
+    Returns per image ``{'grasps': (n, 5), 'scores': (n,)}`` sorted by descending score; the
+    first grasp is the one to execute. The score is the graspable probability ``p``, or with
+    quality logits ``p ** (1 - quality_power) * q ** quality_power`` (``q`` the predicted IoU).
     """
 
     def __init__(
@@ -23,17 +24,29 @@ class GraspPostProcessor:
         nms_threshold: float = 0.3,
         pre_nms_top_k: int = 100,
         max_detections: int = 20,
+        quality_power: float = 0.5,
     ):
         self.box_coder = box_coder
         self.score_threshold = score_threshold
         self.nms_threshold = nms_threshold
         self.pre_nms_top_k = pre_nms_top_k
         self.max_detections = max_detections
+        self.quality_power = quality_power
 
     @torch.no_grad()
-    def __call__(self, offsets: torch.Tensor, logits: torch.Tensor, anchors: torch.Tensor) -> list[dict[str, torch.Tensor]]:
-        """``offsets (B, K, 5)``, ``logits (B, K, 2)``, ``anchors (K, 5)`` -> list of B dicts."""
+    def __call__(
+        self,
+        offsets: torch.Tensor,
+        logits: torch.Tensor,
+        anchors: torch.Tensor,
+        quality: torch.Tensor | None = None,
+    ) -> list[dict[str, torch.Tensor]]:
+        """``offsets (B, K, 5)``, ``logits (B, K, 2)``, ``anchors (K, 5)``, optional quality logits
+        ``(B, K)`` -> list of B dicts."""
         scores_all = logits.float().softmax(-1)[..., 1]
+        if quality is not None:
+            a = self.quality_power
+            scores_all = scores_all.pow(1.0 - a) * torch.sigmoid(quality.float()).pow(a)
         out = []
         for b in range(offsets.shape[0]):
             k = min(self.pre_nms_top_k, scores_all.shape[1])
