@@ -199,6 +199,34 @@ def test_matcher_ignores_sizes_and_ties_go_to_the_nearest_centre():
     assert torch.equal(GraspMatcher()(torch.zeros((0, 5)), (2, 3), 8.0, angles), torch.full((72,), -1))
 
 
+def test_matcher_neighbours_claims_the_two_nearest_adjacent_cells():
+    # 3x3 grid of 10 px cells, one size x 2 angles (0, 90): A = 2, cell c -> anchors 2c, 2c + 1
+    angles = torch.tensor([0.0, 90.0])
+    gt = torch.tensor(
+        [
+            [13.0, 17.0, 10.0, 5.0, 0.0],  # cell (1, 1) = 4, left half, lower half -> cells 3 and 7
+            [29.0, 2.0, 10.0, 5.0, 90.0],  # cell (0, 2) = 2; right of it and above it are off the grid
+            [35.0, 5.0, 10.0, 5.0, 0.0],  # centre off the grid: not even its neighbour (0, 2) is claimed
+            [float("nan"), 5.0, 10.0, 5.0, 0.0],  # invalid: nothing
+        ]
+    )
+    plain = GraspMatcher(15.0)(gt, (3, 3), 10.0, angles)
+    assert torch.nonzero(plain >= 0).flatten().tolist() == [5, 8]
+    m = GraspMatcher(15.0, neighbours=True)(gt, (3, 3), 10.0, angles)
+    expected = torch.full((18,), -1, dtype=torch.long)
+    expected[[2 * 4, 2 * 3, 2 * 7]] = 0
+    expected[2 * 2 + 1] = 1  # GT 1 keeps only its own cell
+    assert torch.equal(m, expected), torch.nonzero(m >= 0).flatten().tolist()
+
+
+def test_matcher_neighbours_prefers_a_ground_truth_in_its_own_cell():
+    angles = torch.tensor([0.0])
+    # GT 0 sits in cell 0 near its right border, so it also claims cell 1; GT 1 is in cell 1 itself
+    gt = torch.tensor([[9.0, 5.0, 10.0, 5.0, 0.0], [12.0, 5.0, 10.0, 5.0, 0.0]])
+    m = GraspMatcher(15.0, neighbours=True)(gt, (1, 2), 10.0, angles)
+    assert m.tolist() == [0, 1]  # cell 1: GT 1 is 0.3 cells from its centre, GT 0 is 0.6
+
+
 def test_matcher_threshold_is_inclusive_and_modulo_180():
     angles = torch.tensor([0.0, 30.0, 60.0, 90.0, 120.0, 150.0])
     for theta, positives in [(165.0, [0, 5]), (-15.0, [0, 5]), (195.0, [0, 1]), (15.5, []), (359.0, [0])]:

@@ -46,6 +46,7 @@ class GraspModelConfig:
     anchor_sizes: list[list[float]] = field(default_factory=lambda: [[24.0, 12.0], [40.0, 16.0], [64.0, 24.0]])
     head_channels: int = 512
     angle_threshold: float = 15.0  # matching: 90 / num_angles
+    match_neighbours: bool = False  # not in the paper: also match the 2 adjacent cells nearest a centre
     neg_ratio: int = 3
     reg_weight: float = 10.0
     score_threshold: float = 0.0
@@ -115,7 +116,7 @@ class GraspDetector(nn.Module):
             quality=config.quality,
         )
         self.box_coder = GraspBoxCoder(config.num_angles)
-        self.matcher = GraspMatcher(config.angle_threshold)
+        self.matcher = GraspMatcher(config.angle_threshold, config.match_neighbours)
         self.loss_fn = GraspLoss(self.box_coder, config.neg_ratio, config.reg_weight, quality_weight=config.quality_weight)
         self.postprocess = GraspPostProcessor(
             self.box_coder,
