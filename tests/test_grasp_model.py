@@ -490,6 +490,11 @@ def test_quality_model_trains_round_trips_and_checks_its_power(tmp_path):
         assert torch.equal(loaded(x)[0]["scores"], model(x)[0]["scores"])
     with pytest.raises(StackgraspError, match="quality_power"):
         tiny_model(quality=True, quality_power=1.5)
+    # the benchmark's decode step takes the quality logits too
+    from stackgrasp.benchmarks.grasp import measure_grasp_latency
+
+    lat = measure_grasp_latency(loaded, "q", repeats=1)
+    assert lat.decode_nms_ms > 0 and math.isfinite(lat.total_ms)
 
 
 # ------------------------------------------------------------------------------ detector
