@@ -15,6 +15,7 @@ import torch
 from stackgrasp.engine.config import load_config
 from stackgrasp.engine.grasp import GraspTrainConfig, GraspTrainTask
 from stackgrasp.engine.trainer import ModelEMA, Trainer, TrainConfig, lr_factor
+from stackgrasp.errors import StackgraspError
 from stackgrasp.models.grasp.detector import load_grasp_model
 
 
@@ -78,6 +79,30 @@ def test_train_writes_checkpoints_and_results(tiny_cornell, tmp_path):
     assert a.config.anchor_sizes == b.config.anchor_sizes
     x = torch.rand(1, 3, 64, 64)
     torch.testing.assert_close(b.raw_forward(x), a.raw_forward(x), atol=2e-2, rtol=2e-2)
+
+    # int8 shipping copy: conv weights int8 + per-channel scales, dequantized on load
+    from stackgrasp.models.checkpoint import INT8_SCALES, dequantize_int8
+
+    export_checkpoint(out / "last.pt", tmp_path / "ship8.pt", half=True, int8=True)
+    shipped8 = torch.load(tmp_path / "ship8.pt", weights_only=True)
+    w8 = shipped8["state_dict"]["head.out.weight"]
+    scales = shipped8[INT8_SCALES]
+    assert w8.dtype == torch.int8 and scales["head.out.weight"].shape == (w8.shape[0],)
+    assert "head.out.bias" not in scales and shipped8["state_dict"]["head.out.bias"].dtype == torch.float16
+    assert (tmp_path / "ship8.pt").stat().st_size < 0.7 * (tmp_path / "ship.pt").stat().st_size
+    c = load_grasp_model(tmp_path / "ship8.pt")
+    ref = a.state_dict()["head.out.weight"]
+    got = c.state_dict()["head.out.weight"]
+    assert torch.equal(got, dequantize_int8(w8, scales["head.out.weight"]))
+    # rounding (scale / 2) plus the fp16 rounding of the stored scale (127 steps of 2^-11 relative)
+    bound = scales["head.out.weight"].float().view(-1, 1, 1, 1) * (0.5 + 127 / 1024) + 1e-6
+    assert ((got - ref).abs() <= bound).all()
+    assert c.config.anchor_sizes == a.config.anchor_sizes
+    # a scale that does not fit its weight is refused with the file and the key
+    shipped8[INT8_SCALES]["head.out.weight"] = torch.ones(3)
+    torch.save(shipped8, tmp_path / "bad8.pt")
+    with pytest.raises(StackgraspError, match="head.out.weight"):
+        load_grasp_model(tmp_path / "bad8.pt")
 
 
 def test_ctrl_c_then_resume_equals_uninterrupted_run(tiny_cornell, tmp_path):

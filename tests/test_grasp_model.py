@@ -600,6 +600,20 @@ def test_checkpoint_round_trip_fp32_and_fp16(tmp_path):
         assert torch.allclose(loaded16.raw_forward(x), ref_raw, atol=0.05)
 
 
+def test_int8_quantization_by_hand_and_its_error_bound():
+    from stackgrasp.models.checkpoint import dequantize_int8, quantize_int8
+
+    w = torch.tensor([[1.27, -0.5, 0.0], [0.0, 0.0, 0.0], [-0.254, 0.1, 0.03]])
+    q, scale = quantize_int8(w)
+    assert q.dtype == torch.int8 and torch.allclose(scale, torch.tensor([0.01, 1.0, 0.002]))
+    assert q.tolist() == [[127, -50, 0], [0, 0, 0], [-127, 50, 15]]
+    conv = torch.randn(8, 3, 3, 3) * torch.logspace(-3, 1, 8).view(-1, 1, 1, 1)
+    q, scale = quantize_int8(conv)
+    err = (dequantize_int8(q, scale) - conv).abs()
+    assert (err <= scale.view(-1, 1, 1, 1) / 2 + 1e-7).all()
+    assert (q.abs().reshape(8, -1).amax(1) == 127).all()  # each channel uses the full range
+
+
 def test_load_grasp_model_errors(tmp_path):
     with pytest.raises(MissingFileError, match="not found"):
         load_grasp_model(tmp_path / "nope.pt")

@@ -36,9 +36,16 @@ def model_info_cmd(name: str, classes: int | None, json_path: Path | None) -> No
 @click.argument("weights", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Checkpoint to write.")
 @click.option("--half/--no-half", default=True, show_default=True, help="Store the weights in fp16 (about half the size).")
-def model_export_cmd(weights: Path, out_path: Path, half: bool) -> None:
+@click.option(
+    "--int8",
+    is_flag=True,
+    help="Store conv/linear weights as int8 with one scale per output channel (about a quarter of fp32); "
+    "re-measure the accuracy of the file.",
+)
+def model_export_cmd(weights: Path, out_path: Path, half: bool, int8: bool) -> None:
     """Copy a trained checkpoint (best.pt / last.pt) without training state, for shipping."""
     from stackgrasp.models.checkpoint import export_checkpoint
 
-    export_checkpoint(weights, out_path, half)
-    click.echo(f"wrote {out_path} ({out_path.stat().st_size / 1e6:.1f} MB{', fp16' if half else ''})")
+    export_checkpoint(weights, out_path, half, int8=int8)
+    storage = ", int8 weights" if int8 else ", fp16" if half else ""
+    click.echo(f"wrote {out_path} ({out_path.stat().st_size / 1e6:.1f} MB{storage})")

@@ -38,9 +38,38 @@ def read_checkpoint(path: str | PathLike[str], kind: str, what: str, map_locatio
     return ckpt
 
 
+#: Checkpoint key of the per-output-channel scales of int8-stored weights (``export --int8``).
+INT8_SCALES = "int8_scales"
+
+
+def quantize_int8(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Symmetric per-output-channel int8: ``w (C, ...)`` -> ``(q int8 (C, ...), scale fp32 (C,))``
+    with ``w ~= q * scale`` and ``|w - q * scale| <= scale / 2``; an all-zero channel gets scale 1."""
+    w = w.detach().float()
+    amax = w.abs().reshape(w.shape[0], -1).amax(1)
+    scale = torch.where(amax > 0, amax / 127.0, torch.ones_like(amax))
+    shape = (-1,) + (1,) * (w.ndim - 1)
+    q = torch.round(w / scale.view(shape)).clamp(-127, 127).to(torch.int8)
+    return q, scale
+
+
+def dequantize_int8(q: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`quantize_int8`: ``q (C, ...) int8``, ``scale (C,)`` -> fp32."""
+    return q.float() * scale.float().view((-1,) + (1,) * (q.ndim - 1))
+
+
 def load_weights(model: nn.Module, ckpt: dict[str, Any], path: str | PathLike[str]) -> nn.Module:
-    """Load ``ckpt['state_dict']`` (fp16 or fp32) into ``model``; returns it in eval mode."""
-    state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
+    """Load ``ckpt['state_dict']`` (fp32, fp16, or int8 weights with ``ckpt['int8_scales']``)
+    into ``model``; returns it in eval mode."""
+    scales = ckpt.get(INT8_SCALES) or {}
+    state = {}
+    for k, v in ckpt["state_dict"].items():
+        if k in scales:
+            if v.dtype != torch.int8 or scales[k].shape != (v.shape[0],):
+                raise StackgraspError(f"{path}: int8 weight {k!r} does not match its scales")
+            state[k] = dequantize_int8(v, scales[k])
+        else:
+            state[k] = v.float() if v.is_floating_point() else v
     try:
         model.load_state_dict(state)
     except RuntimeError as err:
@@ -48,10 +77,16 @@ def load_weights(model: nn.Module, ckpt: dict[str, Any], path: str | PathLike[st
     return model.eval()
 
 
-def export_checkpoint(src: str | PathLike[str], dst: str | PathLike[str], half: bool = True) -> dict[str, Any]:
+def export_checkpoint(
+    src: str | PathLike[str], dst: str | PathLike[str], half: bool = True, int8: bool = False
+) -> dict[str, Any]:
     """Copy a checkpoint of either stage without its training state, weights in fp16 when
     ``half`` (geometry buffers such as anchors stay fp32); written atomically. Returns the
-    exported dict."""
+    exported dict.
+
+    ``int8`` also stores every conv / linear weight (floating, 2 or more dimensions) as int8 with
+    one scale per output channel (:func:`quantize_int8`): about a quarter of the fp32 size. The
+    loaded model computes in fp32 with the dequantized weights, so re-measure its accuracy."""
     src = Path(src)
     if not src.is_file():
         raise MissingFileError(f"weights file not found: {src}")
@@ -62,9 +97,16 @@ def export_checkpoint(src: str | PathLike[str], dst: str | PathLike[str], half: 
     if not isinstance(ckpt, dict) or not str(ckpt.get("kind", "")).startswith("stackgrasp."):
         raise StackgraspError(f"{src}: not a stackgrasp checkpoint")
     out = {k: v for k, v in ckpt.items() if k != "train_state"}
-    if half:
+    if half or int8:
         out["state_dict"] = {
             k: (v.half() if v.is_floating_point() and "anchor" not in k else v) for k, v in ckpt["state_dict"].items()
         }
+    if int8:
+        scales = {}
+        for k, v in ckpt["state_dict"].items():
+            if v.is_floating_point() and v.ndim >= 2 and "anchor" not in k:
+                out["state_dict"][k], scale = quantize_int8(v)
+                scales[k] = scale.half() if half else scale
+        out[INT8_SCALES] = scales
     torch_save_atomic(out, dst)
     return out
