@@ -13,6 +13,12 @@ import math
 import torch
 
 
+def valid_grasps(grasps: torch.Tensor) -> torch.Tensor:
+    """``(N, 5)`` grasps -> ``(N,)`` bool: all finite, with ``w > 0`` and ``h > 0`` (anything else
+    gives infinite offsets or a degenerate rectangle)."""
+    return torch.isfinite(grasps).all(1) & (grasps[:, 2] > 0) & (grasps[:, 3] > 0)
+
+
 class GraspBoxCoder:
     """Encodes grasps ``(N, 5)`` against anchors ``(N, 5)`` into offsets ``(N, 5)`` and back.
 

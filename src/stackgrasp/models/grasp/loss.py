@@ -15,9 +15,9 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from stackgrasp.geometry import rbox_iou_fast
+from stackgrasp.geometry import angle_diff, rbox_iou_fast
 from stackgrasp.metrics.grasp import ANGLE_THRESHOLD
-from stackgrasp.models.grasp.box_coder import GraspBoxCoder
+from stackgrasp.models.grasp.box_coder import GraspBoxCoder, valid_grasps
 
 
 @torch.no_grad()
@@ -28,14 +28,13 @@ def quality_targets(grasps: torch.Tensor, gt: torch.Tensor, angle_threshold: flo
     out = torch.zeros(grasps.shape[0], dtype=torch.float32, device=grasps.device)
     g = grasps.detach().double().cpu()
     t = gt.detach().double().cpu()
-    valid = torch.isfinite(g).all(1) & (g[:, 2] > 0) & (g[:, 3] > 0)
-    t = t[torch.isfinite(t).all(1) & (t[:, 2] > 0) & (t[:, 3] > 0)]
+    valid = valid_grasps(g)
+    t = t[valid_grasps(t)]
     if not bool(valid.any()) or t.shape[0] == 0:
         return out
     gv = g[valid]
     iou = torch.as_tensor(rbox_iou_fast(gv, t))
-    d = torch.remainder(gv[:, 4:5] - t[None, :, 4], 180.0)
-    d = torch.minimum(d, 180.0 - d)
+    d = angle_diff(gv[:, 4:5], t[None, :, 4], period=180.0)
     best = torch.where(d < angle_threshold, iou, torch.zeros_like(iou)).amax(1)
     out[valid.to(out.device)] = best.float().to(out.device)
     return out

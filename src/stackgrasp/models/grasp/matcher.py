@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import torch
 
+from stackgrasp.models.grasp.box_coder import valid_grasps
+
 
 class GraspMatcher:
     """Assigns each anchor the index of its ground truth, or -1.
@@ -49,7 +51,7 @@ class GraspMatcher:
         out = torch.full((h * w * a,), -1, dtype=torch.long, device=gt.device)
         if gt.numel() == 0:
             return out
-        valid = torch.isfinite(gt).all(1) & (gt[:, 2] > 0) & (gt[:, 3] > 0)
+        valid = valid_grasps(gt)
         # an invalid ground truth (NaN/inf, zero or negative size) would give infinite targets
         safe = torch.where(valid[:, None], gt, torch.zeros_like(gt))
         col0 = torch.floor(safe[:, 0] / stride).long()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from stackgrasp.geometry import rbox_nms
-from stackgrasp.models.grasp.box_coder import GraspBoxCoder
+from stackgrasp.models.grasp.box_coder import GraspBoxCoder, valid_grasps
 
 
 class GraspPostProcessor:
@@ -54,7 +54,7 @@ class GraspPostProcessor:
             keep = scores >= self.score_threshold
             scores, idx = scores[keep], idx[keep]
             grasps = self.box_coder.decode(offsets[b, idx].float(), anchors[idx].float())
-            ok = torch.isfinite(grasps).all(1) & (grasps[:, 2] > 0) & (grasps[:, 3] > 0)
+            ok = valid_grasps(grasps)
             grasps, scores = grasps[ok], scores[ok]
             if grasps.shape[0]:
                 kept = rbox_nms(grasps, scores, self.nms_threshold)[: self.max_detections]
