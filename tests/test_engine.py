@@ -103,6 +103,17 @@ def test_train_writes_checkpoints_and_results(tiny_cornell, tmp_path):
     torch.save(shipped8, tmp_path / "bad8.pt")
     with pytest.raises(StackgraspError, match="head.out.weight"):
         load_grasp_model(tmp_path / "bad8.pt")
+    # an int8 weight without its scale would load unscaled: refused
+    del shipped8[INT8_SCALES]["head.out.weight"]
+    torch.save(shipped8, tmp_path / "bad8b.pt")
+    with pytest.raises(StackgraspError, match="head.out.weight.*no scales"):
+        load_grasp_model(tmp_path / "bad8b.pt")
+    # --no-half --int8: everything not quantized stays fp32, and so do the scales
+    export_checkpoint(out / "last.pt", tmp_path / "ship8full.pt", half=False, int8=True)
+    full8 = torch.load(tmp_path / "ship8full.pt", weights_only=True)
+    assert full8["state_dict"]["head.out.weight"].dtype == torch.int8
+    assert full8["state_dict"]["head.out.bias"].dtype == torch.float32
+    assert full8[INT8_SCALES]["head.out.weight"].dtype == torch.float32
 
 
 def test_ctrl_c_then_resume_equals_uninterrupted_run(tiny_cornell, tmp_path):

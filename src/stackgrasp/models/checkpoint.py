@@ -68,6 +68,8 @@ def load_weights(model: nn.Module, ckpt: dict[str, Any], path: str | PathLike[st
             if v.dtype != torch.int8 or scales[k].shape != (v.shape[0],):
                 raise StackgraspError(f"{path}: int8 weight {k!r} does not match its scales")
             state[k] = dequantize_int8(v, scales[k])
+        elif v.dtype == torch.int8:
+            raise StackgraspError(f"{path}: int8 weight {k!r} has no scales ({INT8_SCALES!r})")
         else:
             state[k] = v.float() if v.is_floating_point() else v
     try:
@@ -97,16 +99,17 @@ def export_checkpoint(
     if not isinstance(ckpt, dict) or not str(ckpt.get("kind", "")).startswith("stackgrasp."):
         raise StackgraspError(f"{src}: not a stackgrasp checkpoint")
     out = {k: v for k, v in ckpt.items() if k != "train_state"}
-    if half or int8:
-        out["state_dict"] = {
-            k: (v.half() if v.is_floating_point() and "anchor" not in k else v) for k, v in ckpt["state_dict"].items()
-        }
+    state, scales = {}, {}
+    for k, v in ckpt["state_dict"].items():
+        if not v.is_floating_point() or "anchor" in k:  # geometry buffers are never rounded
+            state[k] = v
+        elif int8 and v.ndim >= 2:
+            state[k], scale = quantize_int8(v)
+            scales[k] = scale.half() if half else scale
+        else:
+            state[k] = v.half() if half else v
+    out["state_dict"] = state
     if int8:
-        scales = {}
-        for k, v in ckpt["state_dict"].items():
-            if v.is_floating_point() and v.ndim >= 2 and "anchor" not in k:
-                out["state_dict"][k], scale = quantize_int8(v)
-                scales[k] = scale.half() if half else scale
         out[INT8_SCALES] = scales
     torch_save_atomic(out, dst)
     return out
