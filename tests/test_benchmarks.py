@@ -1,4 +1,4 @@
-"""`stackgrasp bench grasp|detector`: the tables and JSON figures are consistent (never timed limits)."""
+"""`stackgrasp bench grasp|grasp-train|detector`: the tables and JSON figures are consistent (never timed limits)."""
 
 from __future__ import annotations
 
@@ -63,3 +63,30 @@ def test_bench_detector_unreadable_image_is_named(in_tmp):
     res = CliRunner().invoke(main, ["bench", "detector", "--model", "r-yolov3-tiny", "--repeats", "1", "--image", "scene.png"])
     assert res.exit_code != 0 and "scene.png" in res.output and "not a readable image" in res.output
     assert "Traceback" not in res.output
+
+
+def test_bench_grasp_train_json(in_tmp):
+    import torch
+
+    from stackgrasp.engine.trainer import native_bf16
+    from stackgrasp.models.grasp.detector import build_grasp_model, checkpoint_payload
+
+    model = build_grasp_model("g-resnet18", input_size=64, head_channels=16, feature_stride=16)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    torch.save(checkpoint_payload(model), in_tmp / "tiny.pt")
+    res = CliRunner().invoke(main, ["bench", "grasp-train", "--weights", "tiny.pt", "--batch-size", "2",
+                                    "--repeats", "1", "--json", "t.json"])
+    assert res.exit_code == 0, res.output
+    assert "time / fp32" in res.output and "native bf16 on this CPU" in res.output
+    out = json.loads((in_tmp / "t.json").read_text())
+    assert out["native_bf16"] == native_bf16(torch.device("cpu"))
+    assert [(r["name"], r["amp"], r["batch_size"]) for r in out["steps"]] == [("tiny.pt", "off", 2), ("tiny.pt", "bf16", 2)]
+    for r in out["steps"]:
+        assert r["step_ms"] > 0 and r["images_per_second"] == pytest.approx(2 / (r["step_ms"] / 1e3))
+
+    from stackgrasp.benchmarks.grasp import measure_train_step
+
+    measure_train_step(model, "tiny", batch_size=1, amp_modes=("off",), repeats=1)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # steps train a copy
+    with pytest.raises(ValueError, match="off or bf16"):
+        measure_train_step(model, "tiny", amp_modes=("fp16",))

@@ -14,7 +14,8 @@ import torch
 
 from stackgrasp.engine.config import load_config
 from stackgrasp.engine.grasp import GraspTrainConfig, GraspTrainTask
-from stackgrasp.engine.trainer import ModelEMA, Trainer, TrainConfig, lr_factor
+from stackgrasp.engine import trainer as trainer_module
+from stackgrasp.engine.trainer import ModelEMA, Trainer, TrainConfig, lr_factor, native_bf16, resolve_amp
 from stackgrasp.errors import StackgraspError
 from stackgrasp.models.grasp.detector import load_grasp_model
 
@@ -61,6 +62,8 @@ def test_train_writes_checkpoints_and_results(tiny_cornell, tmp_path):
     hist = json.loads((out / "results.json").read_text())["history"]
     assert [h["epoch"] for h in hist] == [1, 2]
     assert all(0.0 <= h["val_gpsr"] <= 1.0 and h["train_loss"] > 0 for h in hist)
+    # train.amp defaults to auto: bf16 only where this CPU computes it natively, recorded per epoch
+    assert {h["amp"] for h in hist} == {"bf16" if native_bf16(torch.device("cpu")) else "off"}
     assert res["best_fitness"] == max(h["val_gpsr"] for h in hist)
     model = load_grasp_model(out / "best.pt")  # --weights alone is enough
     assert model.config.input_size == 64 and len(model.config.anchor_sizes) == 3
@@ -192,6 +195,29 @@ def test_lr_schedules():
     assert lr_factor(cfg, 1.0) == pytest.approx(0.5, abs=1e-6)
     assert lr_factor(cfg, 2.0) == pytest.approx(1.0) and lr_factor(cfg, 10.0) == pytest.approx(0.0, abs=1e-12)
     assert lr_factor(cfg, 6.0) == pytest.approx(0.5)
+
+
+def test_amp_modes(monkeypatch):
+    cpu = torch.device("cpu")
+    assert resolve_amp("off", cpu).bf16 is False
+    monkeypatch.setattr(trainer_module, "native_bf16", lambda device: False)
+    auto, forced = resolve_amp("auto", cpu), resolve_amp("bf16", cpu)
+    assert (auto.bf16, auto.emulated) == (False, False) and "no native bf16" in auto.note
+    assert (forced.bf16, forced.emulated) == (True, True) and "slower" in forced.note
+    monkeypatch.setattr(trainer_module, "native_bf16", lambda device: True)
+    assert resolve_amp("auto", cpu)[:2] == (True, False) and resolve_amp("bf16", cpu)[:2] == (True, False)
+    with pytest.raises(StackgraspError, match=r"train.amp must be one of auto, bf16, off, got 'fp16'"):
+        resolve_amp("fp16", cpu)
+
+
+def test_forced_emulated_bf16_warns_and_bad_amp_fails_first(tiny_cornell, tmp_path, monkeypatch):
+    monkeypatch.setattr(trainer_module, "native_bf16", lambda device: False)
+    with pytest.warns(UserWarning, match="emulated"):
+        res = run(tiny_cornell, tmp_path / "bf16", "train.amp=bf16", "train.epochs=1")
+    assert res["history"][0]["amp"] == "bf16"
+    with pytest.raises(StackgraspError, match="train.amp"):
+        run(tiny_cornell, tmp_path / "bad", "train.amp=half")
+    assert not (tmp_path / "bad").exists()  # refused before any work
 
 
 def test_bad_config_values_are_named(tiny_cornell):

@@ -86,6 +86,18 @@ def test_scientific_notation_numbers(tmp_path):
         load_config(Cfg, None, ["epochs=1e3"])
 
 
+def test_only_true_and_false_are_booleans(tmp_path):
+    # YAML 1.1 reads off/on/yes/no as booleans, which would turn ``train.amp=off`` into False
+    cfg = load_config(Cfg, None, ["name=off", "extra.mode=no", "model.half=True"])
+    assert cfg.name == "off" and cfg.extra == {"mode": "no"} and cfg.model.half is True
+    path = tmp_path / "c.yaml"
+    path.write_text("name: yes\nmodel:\n  backbone: On\n  half: false\n")
+    cfg = load_config(Cfg, path)
+    assert cfg.name == "yes" and cfg.model.backbone == "On" and cfg.model.half is False
+    with pytest.raises(StackgraspError, match=r"config\.model\.half: expected true/false, got 'on'"):
+        load_config(Cfg, None, ["model.half=on"])
+
+
 @pytest.mark.parametrize(
     "override, key",
     [

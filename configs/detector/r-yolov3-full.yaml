@@ -46,7 +46,7 @@ train:
   scheduler: exponential
   gamma: 0.9
   warmup_epochs: 0
-  amp: bf16
+  amp: auto
   grad_clip: 10.0
   ema: 0.0
   seed: 0

@@ -67,7 +67,7 @@ train:
   scheduler: cosine
   warmup_epochs: 2
   min_lr_ratio: 0.01
-  amp: bf16
+  amp: auto
   ema: 0.999
   ema_tau: 500  # EMA warm-up (optimiser steps): without it the average is mostly random init for epochs
   grad_clip: 10.0

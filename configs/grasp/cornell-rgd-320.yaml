@@ -38,7 +38,7 @@ train:
   weight_decay: 0.0005
   scheduler: cosine
   warmup_epochs: 3
-  amp: bf16
+  amp: auto
   ema: 0.998
   grad_clip: 10.0
   seed: 0

@@ -69,6 +69,42 @@ def bench_grasp(weights: tuple[str, ...], names: tuple[str, ...], repeats: int, 
     _report_latency(rows, repeats, json_path)
 
 
+@bench_group.command("grasp-train")
+@click.option("--weights", type=click.Path(dir_okay=False),
+              help="Checkpoint whose architecture to time [default: models/cornell-rgd.pt if present, else --model].")
+@click.option("--model", "name", default="g-resnet18", show_default=True, help="Named variant, when no checkpoint is used.")
+@click.option("--batch-size", default=16, show_default=True, help="Images per training step.")
+@click.option("--repeats", default=3, show_default=True, help="Timed steps per mode (median reported).")
+@click.option("--threads", default=0, help="torch intra-op threads (0: leave as is).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
+def bench_grasp_train(weights: str | None, name: str, batch_size: int, repeats: int, threads: int, json_path: str | None) -> None:
+    """Training-step time (forward + loss + backward + AdamW, CPU) in fp32 and under bf16 autocast,
+    and whether this CPU computes bf16 natively (what train.amp=auto decides on)."""
+    from pathlib import Path
+
+    import torch
+
+    from stackgrasp.benchmarks.grasp import measure_train_step
+    from stackgrasp.engine.trainer import native_bf16
+    from stackgrasp.models.grasp.detector import build_grasp_model, load_grasp_model
+
+    if threads:
+        torch.set_num_threads(threads)
+    if weights is None and Path("models/cornell-rgd.pt").is_file():
+        weights = "models/cornell-rgd.pt"
+    model, label = (load_grasp_model(weights), Path(weights).name) if weights else (build_grasp_model(name), name)
+    rows = measure_train_step(model, label, batch_size=batch_size, repeats=repeats)
+    base = rows[0].step_ms
+    click.echo(f"{'model':<16} {'amp':<5} {'step (ms)':>10} {'img/s':>7} {'time / fp32':>12}")
+    for r in rows:
+        click.echo(f"{r.name:<16} {r.amp:<5} {r.step_ms:>10.0f} {r.images_per_second:>7.1f} {r.step_ms / base:>12.2f}")
+    native = native_bf16(torch.device("cpu"))
+    click.echo(f"torch threads = {torch.get_num_threads()}; batch {batch_size}; medians of {repeats} steps; "
+               f"native bf16 on this CPU: {'yes' if native else 'no'} (train.amp=auto uses {'bf16' if native else 'fp32'})")
+    if json_path:
+        write_json_atomic(json_path, {"threads": torch.get_num_threads(), "native_bf16": native, "steps": [r.to_json() for r in rows]})
+
+
 @bench_group.command("detector")
 @click.option("--weights", type=click.Path(dir_okay=False), multiple=True,
               help="Checkpoint(s) to time besides the named variants [default: models/sim-detector.pt if present].")

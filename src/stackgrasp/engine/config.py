@@ -1,7 +1,8 @@
 """Training configs: nested dataclasses filled from a YAML file plus ``key.sub=value`` overrides.
 
 ``load_config(Cls, "cfg.yaml", ["train.epochs=50", "model.backbone=resnet18"])`` reads the file,
-applies the overrides (values parsed as YAML scalars/lists), and builds ``Cls``; an unknown key
+applies the overrides (values parsed as YAML scalars/lists, with YAML 1.2 booleans: only
+true/false), and builds ``Cls``; an unknown key
 or a value of the wrong type is an error naming the key and the file.
 """
 
@@ -23,6 +24,24 @@ from stackgrasp.errors import FormatError, StackgraspError
 T = TypeVar("T")
 
 _YAML11_EXP_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
+class _ConfigLoader(yaml.SafeLoader):
+    """SafeLoader with YAML 1.2 booleans: only true/false are booleans, so ``amp: off`` or
+    ``train.amp=off`` stays the string ``"off"`` (YAML 1.1 reads on/off/yes/no as booleans)."""
+
+
+_ConfigLoader.yaml_implicit_resolvers = {
+    first: [(tag, rx) for tag, rx in resolvers if tag != "tag:yaml.org,2002:bool"]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_ConfigLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF")
+)
+
+
+def _load_yaml(text: str) -> Any:
+    return yaml.load(text, Loader=_ConfigLoader)  # noqa: S506 - a SafeLoader subclass
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:
@@ -101,7 +120,7 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str,
             raise StackgraspError(f"override {item!r}: expected key=value, e.g. train.epochs=50")
         key, raw = item.split("=", 1)
         try:
-            value = yaml.safe_load(raw) if raw != "" else ""
+            value = _load_yaml(raw) if raw != "" else ""
         except yaml.YAMLError as err:
             raise StackgraspError(f"override {item!r}: cannot parse value ({err})") from err
         parts = key.strip().split(".")
@@ -124,7 +143,7 @@ def load_config(cls: type[T], path: str | PathLike[str] | None = None, overrides
         if not p.is_file():
             raise FormatError(p, "config file not found")
         try:
-            loaded = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+            loaded = _load_yaml(p.read_text(encoding="utf-8")) or {}
         except yaml.YAMLError as err:
             line = getattr(getattr(err, "problem_mark", None), "line", None)
             raise FormatError(p, f"not valid YAML ({getattr(err, 'problem', err)})", None if line is None else line + 1) from err

@@ -1,7 +1,8 @@
 """The training engine shared by both stages.
 
 A :class:`TrainTask` says what to build and how to score it; the :class:`Trainer` does the
-rest: seeded data order, optimiser and learning-rate schedule, bf16 autocast on CPU, optional
+rest: seeded data order, optimiser and learning-rate schedule, bf16 autocast where the
+hardware computes bf16 natively (``train.amp``), optional
 EMA of the weights, a progress bar, validation every epoch, ``last.pt`` / ``best.pt`` written
 atomically after every epoch, exact resume after an interruption (Ctrl-C or a lost machine
 costs at most the epoch in progress), and DDP under ``torchrun``
@@ -13,10 +14,11 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from os import PathLike
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import torch
 import torch.distributed as dist
@@ -42,7 +44,7 @@ class TrainConfig:
     gamma: float = 0.9  # exponential: lr x gamma after each epoch (the paper's stage-1 schedule)
     warmup_epochs: float = 1.0
     min_lr_ratio: float = 0.01  # cosine floor, as a fraction of lr
-    amp: str = "bf16"  # bf16 | off
+    amp: str = "auto"  # auto (bf16 where native, see resolve_amp) | bf16 | off
     ema: float = 0.0  # EMA decay per optimiser step; 0 = off
     ema_tau: float = 0.0  # EMA warm-up in optimiser steps: decay_t = ema (1 - exp(-t / ema_tau)); 0 = none
     grad_clip: float = 10.0  # max gradient norm; 0 = off
@@ -51,6 +53,50 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda
     threads: int = 0  # torch intra-op threads on CPU; 0 = leave as is
     val_every: int = 1
+
+
+AMP_MODES = ("auto", "bf16", "off")
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bf16 natively: a CUDA device with bf16 support, or a CPU with
+    AVX-512 BF16 or AMX. Elsewhere bf16 autocast is emulated; on an AVX2-only CPU a training step
+    of the Cornell G-ResNet ran about 9x slower in bf16 than in fp32 (``stackgrasp bench train``)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    checks = [getattr(torch.cpu, n, None) for n in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    if all(c is None for c in checks):  # older torch: oneDNN's own (AVX-512 core) test
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return any(bool(c()) for c in checks if c is not None)
+
+
+class AmpChoice(NamedTuple):
+    """What ``train.amp`` means on one device."""
+
+    bf16: bool  # run the training step under bf16 autocast
+    emulated: bool  # bf16 without native hardware support (slow)
+    note: str  # one line for the log
+
+
+def resolve_amp(amp: str, device: torch.device) -> AmpChoice:
+    """``train.amp`` on ``device``: ``off`` -> fp32; ``bf16`` -> bf16 (flagged ``emulated`` where
+    the device has no native bf16); ``auto`` -> bf16 only where native."""
+    if amp not in AMP_MODES:
+        raise StackgraspError(f"train.amp must be one of {', '.join(AMP_MODES)}, got {amp!r}")
+    if amp == "off":
+        return AmpChoice(False, False, "fp32 (train.amp=off)")
+    native = native_bf16(device)
+    if amp == "auto":
+        kind = "bf16" if native else "fp32"
+        return AmpChoice(native, False, f"{kind} (train.amp=auto: {'' if native else 'no '}native bf16 on this {device.type})")
+    if native:
+        return AmpChoice(True, False, "bf16 (train.amp=bf16)")
+    return AmpChoice(True, True, (
+        f"bf16 (train.amp=bf16) although this {device.type} has no native bf16: autocast is emulated and "
+        "can be several times slower than train.amp=off or auto"
+    ))
 
 
 class TrainTask(Protocol):
@@ -194,6 +240,7 @@ class Trainer:
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
         device = self._device()
+        amp = resolve_amp(cfg.amp, device)  # a bad value fails before any work
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self._init_distributed(device)
@@ -239,9 +286,10 @@ class Trainer:
             raise StackgraspError(
                 f"the training set has {len(dataset)} samples: fewer than one batch of {cfg.batch_size} per process"
             )
-        use_amp = cfg.amp == "bf16"
-        if cfg.amp not in ("bf16", "off"):
-            raise StackgraspError(f"train.amp must be bf16 or off, got {cfg.amp!r}")
+        amp_used = "bf16" if amp.bf16 else "off"
+        self._log(f"autocast: {amp.note}")
+        if self.quiet and amp.emulated:
+            warnings.warn(amp.note, stacklevel=2)
         steps = len(loader)
         epoch = start_epoch
         try:
@@ -257,7 +305,7 @@ class Trainer:
                     f = lr_factor(cfg, epoch + i / steps)
                     for g in optimizer.param_groups:
                         g["lr"] = cfg.lr * f
-                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
+                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp.bf16):
                         losses = self.task.loss(train_model, batch, device)
                     loss = losses["loss"]
                     if not torch.isfinite(loss):
@@ -278,6 +326,7 @@ class Trainer:
                     "train_seconds": train_time,
                     "images_per_second": steps * cfg.batch_size * self.world / max(train_time, 1e-9),
                     "lr": cfg.lr * lr_factor(cfg, epoch + 1 - 1e-9),
+                    "amp": amp_used,
                     **{f"train_{k}": v / steps for k, v in sums.items()},
                 }
                 last_epoch = epoch + 1 == cfg.epochs
