@@ -686,6 +686,9 @@ def test_pretrained_missing_file_message(tmp_path):
         build_backbone("resnet18", pretrained=missing)
     msg = str(err.value)
     assert str(missing) in msg and "not found" in msg and "download" in msg
+    assert "resnet18-f37072fd.pth" in msg  # the file that fits this backbone, not another one's
+    with pytest.raises(MissingFileError, match="mobilenet_v3_large-8738ca79.pth"):
+        build_backbone("mobilenet_v3_large", pretrained=missing)
 
 
 def test_pretrained_file_that_does_not_fit_names_the_tensor(tmp_path):

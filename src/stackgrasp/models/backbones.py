@@ -60,12 +60,23 @@ def _block_channels(layer: nn.Sequential) -> int:
     return last.conv3.out_channels if hasattr(last, "conv3") else last.conv2.out_channels
 
 
+# torchvision's ImageNet (IMAGENET1K_V1) file of each backbone, named in the missing-file message
+TORCHVISION_WEIGHT_FILES = {
+    "resnet18": "resnet18-f37072fd.pth",
+    "resnet34": "resnet34-b627a593.pth",
+    "resnet50": "resnet50-0676ba61.pth",
+    "mobilenet_v3_large": "mobilenet_v3_large-8738ca79.pth",
+}
+
+
 def _load_state_dict(model: nn.Module, path: str | PathLike[str], name: str) -> None:
     path = Path(path)
     if not path.is_file():
+        example = TORCHVISION_WEIGHT_FILES.get(name)
         raise MissingFileError(
-            f"pretrained weights file not found: {path} (pass a local torchvision state dict for {name}, "
-            "e.g. resnet50-0676ba61.pth; nothing is downloaded)"
+            f"pretrained weights file not found: {path} (pass a local torchvision state dict for {name}"
+            + (f", e.g. torchvision's {example}" if example else "")
+            + "; nothing is downloaded)"
         )
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
