@@ -10,6 +10,7 @@ pb = pytest.importorskip("pybullet")
 from stackgrasp.simulation.camera import SimCamera, d415_intrinsics, top_down_pose  # noqa: E402
 from stackgrasp.simulation.dataset import simulate_scene  # noqa: E402
 from stackgrasp.simulation.labels import instance_mask, label_objects  # noqa: E402
+from stackgrasp.simulation import scene as scene_module  # noqa: E402
 from stackgrasp.simulation.objects import ObjectSpec, Part  # noqa: E402
 from stackgrasp.simulation.scene import PileWorld, SceneConfig, SceneGenerationError, make_scene  # noqa: E402
 
@@ -113,12 +114,27 @@ def test_small_pile_that_settled_side_by_side_is_rebuilt_narrower():
     assert any(set(o["rests_on"]) & ids for o in objects)  # one object really rests on the other
 
 
-def test_two_object_pile_that_needs_more_than_12_attempts():
-    """Scene 1624 of seed 0 (2 objects, stacked) failed all 12 attempts of the old budget,
-    stopping `data simulate --first-scene 1200`; the budget is now 40."""
-    with pytest.raises(SceneGenerationError, match="12 attempts"):
+def test_retry_budget_covers_a_pile_that_needs_more_than_12_attempts(monkeypatch):
+    """Scene 1624 of seed 0 (2 objects, stacked) failed all 12 attempts of the old budget on the
+    machine that made `data simulate --first-scene 1200`; the budget is now 40. How many attempts
+    a pile needs depends on the CPU's floating point (another CPU settled it in fewer), so the
+    failures are forced here: the first 15 attempts fail, whatever the physics does."""
+    real_pile = scene_module._pile
+    tried: list[int] = []
+
+    def pile_failing_first_15(world, specs, rng, attempt=0):
+        tried.append(attempt)
+        if attempt < 15:
+            raise SceneGenerationError(f"forced failure of attempt {attempt}")
+        return real_pile(world, specs, rng, attempt)
+
+    monkeypatch.setattr(scene_module, "_pile", pile_failing_first_15)
+    with pytest.raises(SceneGenerationError, match=r"in 12 attempts: forced failure of attempt 11"):
         simulate_scene(1624, seed=0, scene_config=SceneConfig(max_attempts=12))
-    scene = simulate_scene(1624, seed=0)
+    assert tried == list(range(12))
+    tried.clear()
+    scene = simulate_scene(1624, seed=0)  # default budget: 40
+    assert tried[:16] == list(range(16))
     objects = scene.record["objects"]
     assert scene.kind == "stacked" and len(objects) == 2
     ids = {o["instance_id"] for o in objects}

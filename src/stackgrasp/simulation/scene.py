@@ -65,7 +65,9 @@ class SceneConfig:
         max_attempts: how many times a scene is rebuilt before giving up. A retry budget, not a
             setting of the scene: attempt ``k`` draws the same numbers whatever the budget, so a
             scene made within fewer attempts is the same with a larger one (a 2-object pile of
-            seed 0 needed more than 12: scene 1624).
+            seed 0 needed more than 12 on one machine: scene 1624). Physics is not bit-identical
+            across CPUs, so the attempts a pile needs, and so its outcome, can differ between
+            machines; on one machine a seed gives the same scenes.
     """
 
     time_step: float = 1.0 / 240.0
