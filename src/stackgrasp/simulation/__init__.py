@@ -11,6 +11,7 @@
 * :mod:`~stackgrasp.simulation.augment` -- the paper's scattered-stacking augmentation.
 * :mod:`~stackgrasp.simulation.card` -- split files and the dataset card.
 * :mod:`~stackgrasp.simulation.preview` -- labels drawn over images.
+* :mod:`~stackgrasp.simulation.bullet` -- the one PyBullet import (clear error when missing).
 
 PyBullet (and torch, through :mod:`stackgrasp.geometry`) are imported lazily, so importing
 this package is cheap and works without PyBullet.

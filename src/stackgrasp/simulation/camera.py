@@ -24,6 +24,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from stackgrasp.simulation.bullet import import_pybullet
+
 __all__ = [
     "CameraIntrinsics",
     "LightSettings",
@@ -289,7 +291,7 @@ class SimCamera:
 
     def render(self, light: LightSettings | None = None, segmentation: bool = True) -> RenderOutput:
         """Render the current scene with the CPU TinyRenderer."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         light = light or LightSettings()
         intr = self.intrinsics

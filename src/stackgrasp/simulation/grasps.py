@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from stackgrasp.simulation.bullet import import_pybullet
 from stackgrasp.simulation.camera import SimCamera
 from stackgrasp.simulation.gripper import GripperConfig, SimGripper
 from stackgrasp.simulation.labels import ObjectLabel
@@ -231,7 +232,7 @@ def label_grasps(
         seg: ``(H, W)`` body ids of the scene render; depth: ``(H, W)`` clean depth (metres).
         labels: the scene's object labels (only top-layer ones get grasps).
     """
-    import pybullet as pb
+    pb = import_pybullet()
 
     cfg = config or GraspConfig()
     gripper = SimGripper(world.client, cfg.gripper)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stackgrasp.simulation.bullet import import_pybullet
 from stackgrasp.simulation.meshes import matrix_to_quaternion, rpy_to_matrix
 
 __all__ = ["GraspOutcome", "GripperConfig", "SimGripper"]
@@ -72,7 +73,7 @@ class SimGripper:
     """The gripper in a PyBullet client; create it *before* ``saveState`` so trials can restore state."""
 
     def __init__(self, client: int, config: GripperConfig | None = None) -> None:
-        import pybullet as pb
+        pb = import_pybullet()
 
         self.client = client
         self.config = cfg = config or GripperConfig()
@@ -127,20 +128,20 @@ class SimGripper:
 
     def tcp_position(self) -> np.ndarray:
         """Current TCP position (world, metres)."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         p, _ = pb.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
         return np.asarray(p) - [0.0, 0.0, self._tcp_offset]
 
     def width(self) -> float:
         """Current opening between the finger pads (metres)."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         return float(sum(pb.getJointState(self.body, j, physicsClientId=self.client)[0] for j in (0, 1)))
 
     def teleport(self, tcp: np.ndarray, yaw: float, opening: float) -> None:
         """Put the gripper at a TCP pose with the fingers ``opening`` metres apart, at rest."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         base, q = self._base_pose(tcp, yaw)
         self._orn = q
@@ -157,7 +158,7 @@ class SimGripper:
         self.teleport(np.asarray(_PARK), 0.0, self.config.max_opening)
 
     def _hold_fingers(self, half: float, force: float) -> None:
-        import pybullet as pb
+        pb = import_pybullet()
 
         for j in (0, 1):
             pb.setJointMotorControl2(
@@ -168,7 +169,7 @@ class SimGripper:
     # -- motion ---------------------------------------------------------------------------
     def _move_tcp(self, world, target: np.ndarray, yaw: float, others: set[int]) -> bool:
         """Move the TCP in a straight line to ``target``; True if any body in ``others`` was touched."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         start = self.tcp_position()
         dist = float(np.linalg.norm(target - start))
@@ -185,7 +186,7 @@ class SimGripper:
         return touched or self._touching(others)
 
     def _touching(self, bodies: set[int]) -> bool:
-        import pybullet as pb
+        pb = import_pybullet()
 
         for c in pb.getContactPoints(bodyA=self.body, physicsClientId=self.client):
             if c[2] in bodies:
@@ -193,14 +194,14 @@ class SimGripper:
         return False
 
     def _finger_contacts(self, body: int) -> tuple[bool, bool]:
-        import pybullet as pb
+        pb = import_pybullet()
 
         pts = pb.getContactPoints(bodyA=self.body, bodyB=body, physicsClientId=self.client)
         return any(c[3] == 0 for c in pts), any(c[3] == 1 for c in pts)
 
     def _close(self, world) -> None:
         """Step until the fingers stop (or ``close_time`` passes)."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         steps = int(self.config.close_time / world.config.time_step)
         done = 0
@@ -216,7 +217,7 @@ class SimGripper:
 
         Leaves the world in the state after the trial; restore it before the next one.
         """
-        import pybullet as pb
+        pb = import_pybullet()
 
         cfg = self.config
         others = {o.body for o in world.objects if o.body != target} | {world.table}

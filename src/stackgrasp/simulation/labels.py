@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stackgrasp.simulation.bullet import import_pybullet
 from stackgrasp.simulation.camera import LightSettings, SimCamera
 from stackgrasp.simulation.scene import PileWorld, SceneObject
 
@@ -112,7 +113,7 @@ def render_alone_counts(
 
     Objects with ``skip[k]`` true are not rendered (their entry is ``None``).
     """
-    import pybullet as pb
+    pb = import_pybullet()
 
     cid = world.client
     skip = skip or [False] * len(objects)

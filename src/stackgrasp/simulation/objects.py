@@ -24,6 +24,7 @@ from typing import Literal
 
 import numpy as np
 
+from stackgrasp.simulation.bullet import import_pybullet
 from stackgrasp.simulation import meshes as M
 
 __all__ = [
@@ -285,7 +286,7 @@ def build_object(
         orientation: world orientation quaternion ``(x, y, z, w)`` of the object frame.
         appearance: scale and colours; the catalogue's nominal look if ``None``.
     """
-    import pybullet as pb
+    pb = import_pybullet()
 
     app = appearance or nominal_appearance(spec)
     links = _mass_links(spec, app.scale)

@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 
 from stackgrasp.errors import StackgraspError
+from stackgrasp.simulation.bullet import import_pybullet
 from stackgrasp.simulation.meshes import matrix_to_quaternion, quaternion_to_matrix, rpy_to_matrix
 from stackgrasp.simulation.objects import CATALOGUE, Appearance, BuiltObject, ObjectSpec, build_object, sample_appearance
 
@@ -129,7 +130,7 @@ class PileWorld:
     """
 
     def __init__(self, config: SceneConfig | None = None, table_rgb: tuple[float, float, float] = (0.62, 0.6, 0.56)) -> None:
-        import pybullet as pb
+        pb = import_pybullet()
 
         self.config = config or SceneConfig()
         self.client = pb.connect(pb.DIRECT)
@@ -154,7 +155,7 @@ class PileWorld:
     # -- lifetime --------------------------------------------------------------------
     def close(self) -> None:
         """Disconnect the client (idempotent)."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         if self.client is not None and self.client >= 0:
             try:
@@ -186,14 +187,14 @@ class PileWorld:
 
     def remove_object(self, obj: SceneObject) -> None:
         """Delete an object from the world."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         pb.removeBody(obj.body, physicsClientId=self.client)
         self.objects.remove(obj)
 
     def pose(self, obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
         """World position ``(3,)`` (metres) and quaternion ``(4,)`` ``(x, y, z, w)`` of the object frame."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         p, q = pb.getBasePositionAndOrientation(obj.body, physicsClientId=self.client)
         return np.asarray(p), np.asarray(q)
@@ -219,14 +220,14 @@ class PileWorld:
     # -- physics ------------------------------------------------------------------------
     def step(self, n: int = 1) -> None:
         """Advance the simulation by ``n`` steps."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         for _ in range(n):
             pb.stepSimulation(physicsClientId=self.client)
 
     def at_rest(self) -> bool:
         """True if every object moves slower than the rest thresholds."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         v_lin = self.config.rest_speed
         v_ang = self.config.rest_speed * 20
@@ -251,7 +252,7 @@ class PileWorld:
     # -- the temporary drop box ------------------------------------------------------------
     def add_box(self, centre: tuple[float, float], side: float) -> None:
         """Four static walls around a square of ``side`` (metres) centred at ``centre`` on the table."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         t = 0.01
         hgt = self.config.box_wall_height
@@ -267,7 +268,7 @@ class PileWorld:
 
     def remove_box(self) -> None:
         """Remove the drop box's walls."""
-        import pybullet as pb
+        pb = import_pybullet()
 
         for w in self._walls:
             pb.removeBody(w, physicsClientId=self.client)
@@ -346,7 +347,7 @@ class PileWorld:
         return cv2.convexHull(v.astype(np.float32)).reshape(-1, 2).astype(np.float64)
 
     def _reset_pose(self, obj: SceneObject, pos: np.ndarray, q: tuple) -> None:
-        import pybullet as pb
+        pb = import_pybullet()
 
         pb.resetBasePositionAndOrientation(obj.body, list(map(float, pos)), list(q), physicsClientId=self.client)
         pb.resetBaseVelocity(obj.body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=self.client)
@@ -358,7 +359,7 @@ class PileWorld:
         A contact between A and B whose normal (pointing from B to A) has a z component above
         ``min_normal_z`` and a positive normal force means A rests on B.
         """
-        import pybullet as pb
+        pb = import_pybullet()
 
         bodies = {o.body for o in self.objects}
         out: dict[int, set[int]] = {b: set() for b in bodies}
