@@ -90,3 +90,10 @@ def test_bench_grasp_train_json(in_tmp):
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # steps train a copy
     with pytest.raises(ValueError, match="off or bf16"):
         measure_train_step(model, "tiny", amp_modes=("fp16",))
+
+
+def test_bench_grasp_train_bad_input_is_named(in_tmp):
+    res = CliRunner().invoke(main, ["bench", "grasp-train", "--weights", "missing.pt", "--repeats", "1"])
+    assert res.exit_code != 0 and "missing.pt" in res.output and "Traceback" not in res.output
+    res = CliRunner().invoke(main, ["bench", "grasp-train", "--model", "g-resnet18", "--batch-size", "0"])
+    assert res.exit_code == 2 and "--batch-size" in res.output

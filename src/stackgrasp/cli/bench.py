@@ -73,8 +73,8 @@ def bench_grasp(weights: tuple[str, ...], names: tuple[str, ...], repeats: int, 
 @click.option("--weights", type=click.Path(dir_okay=False),
               help="Checkpoint whose architecture to time [default: models/cornell-rgd.pt if present, else --model].")
 @click.option("--model", "name", default="g-resnet18", show_default=True, help="Named variant, when no checkpoint is used.")
-@click.option("--batch-size", default=16, show_default=True, help="Images per training step.")
-@click.option("--repeats", default=3, show_default=True, help="Timed steps per mode (median reported).")
+@click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1), help="Images per training step.")
+@click.option("--repeats", default=3, show_default=True, type=click.IntRange(min=1), help="Timed steps per mode (median reported).")
 @click.option("--threads", default=0, help="torch intra-op threads (0: leave as is).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
 def bench_grasp_train(weights: str | None, name: str, batch_size: int, repeats: int, threads: int, json_path: str | None) -> None:

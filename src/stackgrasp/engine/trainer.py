@@ -61,7 +61,7 @@ AMP_MODES = ("auto", "bf16", "off")
 def native_bf16(device: torch.device) -> bool:
     """Whether ``device`` computes bf16 natively: a CUDA device with bf16 support, or a CPU with
     AVX-512 BF16 or AMX. Elsewhere bf16 autocast is emulated; on an AVX2-only CPU a training step
-    of the Cornell G-ResNet ran about 9x slower in bf16 than in fp32 (``stackgrasp bench train``)."""
+    of the Cornell G-ResNet took 11x as long in bf16 as in fp32 (``stackgrasp bench grasp-train``)."""
     if device.type == "cuda":
         return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
     if device.type != "cpu":
