@@ -32,13 +32,26 @@ def main() -> None:
 
 
 @main.command()
-def demo() -> None:
-    """Clear a simulated pile end to end (not built yet)."""
-    click.echo(
-        "stackgrasp demo: the simulated pile-clearing demo is not built yet "
-        "(it needs the simulator, both trained models and the sequential loop). "
-        "Try `stackgrasp eval --help` or `stackgrasp bench --help`."
-    )
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), help="Run folder [default: runs/demo-DATE-TIME].")
+@click.option("--objects", "n_objects", default=5, show_default=True, type=int, help="Objects in the pile.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Pile seed.")
+@click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
+@click.option("--grasp-weights", type=click.Path(dir_okay=False),
+              help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
+@click.option("--collision-aware", type=click.Choice(["off", "rank", "reject"]), default="off", show_default=True,
+              help="Rank down or reject grasps whose finger landing zones hold something higher.")
+@click.option("--threads", default=2, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
+def demo(out_dir: str | None, n_objects: int, seed: int, detector_weights: str | None, grasp_weights: str | None,
+         collision_aware: str, threads: int) -> None:
+    """Clear a simulated pile of stacked objects end to end with the committed models: a line per attempt,
+    an annotated frame per step, a contact sheet and a summary in the run folder."""
+    from stackgrasp.loop.demo import run_demo
+
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    run_demo(out_dir, n_objects, seed, detector_weights, grasp_weights, collision_aware, echo=click.echo)
 
 
 def _register() -> None:

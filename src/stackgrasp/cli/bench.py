@@ -146,3 +146,89 @@ def bench_detector(weights: tuple[str, ...], names: tuple[str, ...], image_path:
         rows.append(measure_detector_latency(load_yolo_model(w), Path(w).name, image, hw, repeats))
     frame = image_path or f"random {hw[0]}x{hw[1]} frame"
     _report_latency(rows, repeats, json_path, image=frame)
+
+
+@bench_group.command("pipeline")
+@click.option("--frames", "n_frames", default=6, show_default=True, type=click.IntRange(min=1), help="Frames to run on.")
+@click.option("--repeats", default=3, show_default=True, type=click.IntRange(min=1), help="Timed runs per frame.")
+@click.option("--data", "data_dir", type=click.Path(file_okay=False),
+              help="A simulated dataset folder to take the frames from [default: stacked piles simulated in-process].")
+@click.option("--seed", default=0, show_default=True, help="Seed of the in-process piles.")
+@click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
+@click.option("--grasp-weights", type=click.Path(dir_okay=False),
+              help="Stage-2 checkpoint [default: models/sim-grasp.pt, else models/cornell-rgd.pt].")
+@click.option("--stage2-top-k", type=click.IntRange(min=1),
+              help="Stage-2 candidates passed to NMS [default: the grasp model's pre_nms_top_k].")
+@click.option("--threads", default=0, type=click.IntRange(min=0), help="torch intra-op threads (0: leave as is).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
+def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int, detector_weights: str | None,
+                   grasp_weights: str | None, stage2_top_k: int | None, threads: int, json_path: str | None) -> None:
+    """Two-stage pipeline per frame (CPU, fp32): stage 1 / crop / stage 2 / depth+3D / total, and
+    total / (stage-1 forward + stage-2 forward) from the same run."""
+    import torch
+
+    from stackgrasp.benchmarks.pipeline import bench_grasp_weights, dataset_frames, run_pipeline_benchmark, simulated_frames
+    from stackgrasp.pipeline import PipelineConfig, load_pipeline
+
+    if threads:
+        torch.set_num_threads(threads)
+    grasp_path, note = bench_grasp_weights(grasp_weights)
+    pipe = load_pipeline(detector_weights, grasp_path, PipelineConfig(stage2_pre_nms_top_k=stage2_top_k))
+    frames = dataset_frames(data_dir, n_frames) if data_dir else simulated_frames(n_frames, seed)
+    result = run_pipeline_benchmark(pipe, frames, repeats)
+    if note:
+        result.notes.append(note)
+    top_k = stage2_top_k or pipe.grasp_model.config.pre_nms_top_k
+    result.notes.append(f"models: {detector_weights or 'models/sim-detector.pt'} + {grasp_path.name} "
+                        f"(stage-2 NMS over the best {top_k}); frames: "
+                        + (data_dir if data_dir else f"{n_frames} simulated stacked piles, seed {seed}"))
+    click.echo(result.table())
+    if json_path:
+        write_json_atomic(json_path, result.to_json())
+
+
+@bench_group.command("sim")
+@click.option("--objects", "objects", default="2-8", show_default=True, help="Pile sizes: a range 2-8, a list 2,4,8 or one size.")
+@click.option("--trials", default=40, show_default=True, type=int, help="Trials (fresh piles) per pile size.")
+@click.option("--workers", default=2, show_default=True, type=int, help="Worker processes (the figures do not depend on it).")
+@click.option("--perception", type=click.Choice(["models", "oracle-detection", "oracle"]), default="models", show_default=True,
+              help="models: both learned stages; oracle-detection: true top objects + learned grasps; oracle: also validated grasps.")
+@click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="off", show_default=True,
+              help="Rank down (on = rank) or reject grasps whose finger landing zones hold something higher.")
+@click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
+              help="Grasp depth rule of the pipeline (corners: the paper's).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Benchmark seed (trial piles derive from it).")
+@click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
+@click.option("--grasp-weights", type=click.Path(dir_okay=False),
+              help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False),
+              help="Folder of trial results and run logs; a rerun resumes it [default: runs/bench-sim/PERCEPTION-collision-CA-seedS].")
+@click.option("--save-frames", is_flag=True, help="Keep every capture (colour + depth PNG) in the run logs.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the figures as JSON.")
+@click.option("--plot", "plot_path", type=click.Path(dir_okay=False), help="Draw the bar plot beside the paper's (PNG).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def bench_sim(objects: str, trials: int, workers: int, perception: str, collision_aware: str, depth_rule: str, seed: int,
+              detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
+              json_path: str | None, plot_path: str | None, quiet: bool) -> None:
+    """The simulated Table 5: fresh stacked piles cleared by the loop; per pile size top-object detection,
+    HGSR, declutter rate, grasp success and erroneous touches per attempt, perception time."""
+    from stackgrasp.benchmarks.sim import SimBenchConfig, markdown_table, parse_sizes, plot_report, run_sim_benchmark
+    from stackgrasp.errors import StackgraspError
+
+    if workers < 1:
+        raise StackgraspError(f"--workers: expected at least 1, got {workers}")
+    cfg = SimBenchConfig(sizes=parse_sizes(objects), trials=trials, perception=perception, collision_aware=collision_aware,
+                         seed=seed, detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
+                         save_frames=save_frames).validate()
+    for note in cfg.notes:
+        click.echo(f"note: {note}", err=True)
+    out = out_dir or f"runs/bench-sim/{perception}-collision-{collision_aware}-seed{seed}"
+    report = run_sim_benchmark(cfg, out, workers=workers, progress=not quiet)
+    click.echo(markdown_table(report))
+    c = report["config"]
+    click.echo(f"perception {perception}, collision-aware {collision_aware}, depth rule {depth_rule}, seed {seed}; "
+               f"{c['trials_run']} trials run, {c['trials_resumed']} resumed, {c['wall_s']:.0f} s on {workers} worker(s); results in {out}")
+    if json_path:
+        write_json_atomic(json_path, report)
+    if plot_path:
+        plot_report(report, plot_path)

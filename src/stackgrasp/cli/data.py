@@ -321,27 +321,42 @@ def show_cmd(dataset: Path, index: int | None, stem: str | None, out_png: Path, 
                + ("" if occluded else ", occluded not drawn") + ")")
 
 
+from stackgrasp.data.crop import DEFAULT_MARGIN as DEFAULT_CROP_MARGIN  # noqa: E402 - export-grasps defaults
+from stackgrasp.data.crop import DEFAULT_MIN_SIDE as DEFAULT_CROP_MIN_SIDE  # noqa: E402
+
+
 @data_group.command("export-grasps")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Cornell-layout output folder.")
-@click.option("--crop-size", type=int, default=320, show_default=True, help="Side of the square crop around each top-layer object (pixels).")
+@click.option("--crop-size", type=int, default=224, show_default=True,
+              help="Side of the written crops in pixels (the stage-2 model's input size).")
+@click.option("--margin", type=float, default=DEFAULT_CROP_MARGIN, show_default=True,
+              help="Crop square beyond the object's axis-aligned bounds, as a fraction of their larger side.")
+@click.option("--min-side", type=float, default=DEFAULT_CROP_MIN_SIDE, show_default=True,
+              help="Smallest crop square in image pixels (small objects).")
 @click.option("--min-positive", type=int, default=1, show_default=True, help="Leave out objects with fewer successful grasps.")
 @click.option("--skip-touching/--keep-touching", default=False, show_default=True,
               help="Count successful grasps whose fingers touched other objects as negatives.")
-def export_grasps_cmd(dataset: Path, out_dir: Path, crop_size: int, min_positive: int, skip_touching: bool) -> None:
+def export_grasps_cmd(dataset: Path, out_dir: Path, crop_size: int, margin: float, min_side: float, min_positive: int,
+                      skip_touching: bool) -> None:
     """Stage-2 set in Cornell layout (pcdNNNNr.png, d.tiff, cpos/cneg.txt, index.json) from DATASET's grasp trials.
 
-    DATASET must have been simulated with --grasps.
+    Each top-layer object is cropped as the pipeline crops it (stackgrasp.data.crop): the square
+    around its box plus --margin, resized to --crop-size. DATASET must have been simulated with --grasps.
     """
     from stackgrasp.simulation.export import export_cornell
 
     _existing_dir(dataset, "a simulated dataset")
     _check(crop_size >= 1, f"--crop-size must be positive, got {crop_size}")
+    _check(margin >= 0, f"--margin must be >= 0, got {margin}")
+    _check(min_side > 0, f"--min-side must be positive, got {min_side}")
     _check(min_positive >= 0, f"--min-positive must be non-negative, got {min_positive}")
     if out_dir.exists() and not out_dir.is_dir():
         raise StackgraspError(f"{out_dir}: exists and is not a directory")
-    n = export_cornell(dataset, out_dir, crop_size=crop_size, min_positive=min_positive, skip_touching=skip_touching)
-    click.echo(f"wrote {n} samples to {out_dir} (Cornell layout, {crop_size}x{crop_size} crops; index.json maps them to scenes)")
+    n = export_cornell(dataset, out_dir, crop_size=crop_size, min_positive=min_positive, skip_touching=skip_touching,
+                       margin=margin, min_side=min_side)
+    click.echo(f"wrote {n} samples to {out_dir} (Cornell layout, {crop_size}x{crop_size} object crops, margin {margin}; "
+               "index.json maps them to scenes)")
 
 
 @data_group.command("card")

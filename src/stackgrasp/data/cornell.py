@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from stackgrasp.data.crop import normalise_depth as _normalise_depth  # one rule for Cornell and object crops
 from stackgrasp.data.formats import (
     CornellSample,
     find_cornell_samples,
@@ -52,17 +53,6 @@ class CornellDataConfig:
     seed: int = 0
     objects_file: str | None = None  # object-wise split: lines "pcdNNNN object_id"
     augment: GraspAugmentConfig = field(default_factory=GraspAugmentConfig)
-
-
-def _normalise_depth(d: np.ndarray) -> np.ndarray:
-    """Depth (any unit) -> [0, 1] by the image's own valid range; holes (0 / NaN) -> 0."""
-    d = d.astype(np.float32)
-    valid = np.isfinite(d) & (d > 0)
-    out = np.zeros_like(d)
-    if valid.any():
-        lo, hi = np.percentile(d[valid], [1, 99])
-        out[valid] = np.clip((d[valid] - lo) / max(hi - lo, 1e-6), 0, 1)
-    return out
 
 
 def load_cornell_input(sample: CornellSample, channels: str, depth_in_blue: bool) -> np.ndarray:

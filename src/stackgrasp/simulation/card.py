@@ -164,9 +164,55 @@ def dataset_statistics(dataset_dir: str | Path) -> dict[str, Any]:
         "unlabelled_hidden": int(sum(not o["labelled"] for o in objects)),
         "grasp_trials": len(grasps),
         "grasp_successes": int(sum(g["success"] for g in grasps)),
+        "grasp_by_support": grasp_support_statistics(recs) if grasps else None,
         "occlusion_agreement": _agreement(recs),
         "splits": splits,
     }
+
+
+GRASP_OUTCOMES: tuple[str, ...] = ("success", "collision", "blocked", "empty", "slipped")
+"""The outcomes of a simulated grasp trial (:class:`~stackgrasp.simulation.gripper.GraspOutcome`)."""
+
+
+def grasp_support_statistics(recs: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Grasp-trial figures of top-layer objects split by what they rest on.
+
+    ``"table"``: objects whose ``rests_on`` holds only the table (id 0) or nothing;
+    ``"objects"``: objects resting on at least one other object. Per group: ``objects`` (top-layer
+    objects with trials), ``graspable`` (of them, with at least one successful trial),
+    ``graspable_share``, ``trials``, ``successes``, ``trial_success`` (share) and
+    ``outcomes`` (trial count per outcome). Shares are ``None`` for an empty group.
+    """
+    groups: dict[str, dict[str, Any]] = {}
+    for name in ("table", "objects"):
+        groups[name] = {"objects": 0, "graspable": 0, "trials": 0, "successes": 0, "outcomes": {k: 0 for k in GRASP_OUTCOMES}}
+    for r in recs:
+        for o in r["objects"]:
+            if not o.get("top_layer") or not o.get("grasps"):
+                continue
+            g = groups["objects" if any(b != 0 for b in o.get("rests_on", [])) else "table"]
+            g["objects"] += 1
+            g["graspable"] += int(any(t["success"] for t in o["grasps"]))
+            g["trials"] += len(o["grasps"])
+            g["successes"] += sum(bool(t["success"]) for t in o["grasps"])
+            for t in o["grasps"]:
+                g["outcomes"][t["outcome"]] = g["outcomes"].get(t["outcome"], 0) + 1
+    for g in groups.values():
+        g["graspable_share"] = g["graspable"] / g["objects"] if g["objects"] else None
+        g["trial_success"] = g["successes"] / g["trials"] if g["trials"] else None
+    return groups
+
+
+def format_grasp_support(groups: dict[str, dict[str, Any]]) -> str:
+    """The table of :func:`grasp_support_statistics` (a row per support group)."""
+    rows = []
+    for name, g in groups.items():
+        oc = g["outcomes"]
+        rows.append([
+            {"table": "the table", "objects": "other objects"}[name], g["objects"], _pct(g["graspable_share"]),
+            f"{_pct(g['trial_success'])} ({g['successes']} / {g['trials']})", *(oc.get(k, 0) for k in GRASP_OUTCOMES[1:]),
+        ])
+    return _table(["top objects resting on", "objects", ">= 1 success", "trials successful", *GRASP_OUTCOMES[1:]], rows)
 
 
 def _table(header: list[str], rows: list[list[Any]]) -> str:
@@ -240,6 +286,8 @@ def format_statistics(stats: dict[str, Any]) -> str:
             f"grasp trials: {stats['grasp_trials']}, {stats['grasp_successes']} successful "
             f"({_pct(stats['grasp_successes'] / stats['grasp_trials'])})"
         )
+        if stats.get("grasp_by_support"):
+            lines += ["grasp trials of top-layer objects by what they rest on:", format_grasp_support(stats["grasp_by_support"])]
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -1,12 +1,20 @@
 """Stage-2 export: crops of top-layer objects with their simulated grasp labels, in Cornell layout.
 
 For every top-layer object of a simulated dataset (made with grasp labels) that has at least
-``min_positive`` successful grasps, a ``crop_size`` square window centred on the object's box
-(shifted to stay inside the image) is written as ``pcdNNNNr.png`` (RGB), ``pcdNNNNd.tiff``
-(float32 depth, metres), ``pcdNNNNcpos.txt`` / ``pcdNNNNcneg.txt`` (successful / failed trials,
-4 corner lines ``x y`` per rectangle, ``p0 -> p1`` along the closing direction), 100 samples
-per folder ``01``, ``02``, ... as in the Cornell set. ``index.json`` maps every sample id to its
-scene, object instance and crop offset, so object-wise splits are possible.
+``min_positive`` successful grasps, the object's crop is made by
+:func:`stackgrasp.data.crop.crop_object` -- the one function the pipeline also feeds stage 2
+with (DESIGN.md 8), so scale and framing match: the axis-aligned square around the object's
+box plus ``margin`` (at least ``min_side`` px), resized to ``crop_size x crop_size``. Written per
+sample: ``pcdNNNNr.png`` (RGB of the crop), ``pcdNNNNd.tiff`` (float32 metres, the
+nearest-resampled crop depth, 0 = hole), ``pcdNNNNcpos.txt`` / ``pcdNNNNcneg.txt`` (successful
+/ failed trials moved into crop pixels with the crop's affine, 4 corner lines ``x y`` per
+rectangle, ``p0 -> p1`` along the closing direction), 100 samples per folder ``01``, ``02``, ...
+as in the Cornell set. ``index.json`` maps every sample id to its scene, object instance, box
+and the image -> crop affine ``matrix`` (2x3), so object-wise splits and mapping back are possible.
+
+Read back through :func:`stackgrasp.data.cornell.load_cornell_input` with ``channels='rgd'``
+(``depth_in_blue`` false) a sample equals the pipeline's ``crop_object(...).image`` of the same
+frame bit for bit (the depth normalisation is the same function).
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from stackgrasp.data.crop import DEFAULT_MARGIN, DEFAULT_MIN_SIDE
 from stackgrasp.errors import MissingFileError, StackgraspError
 
 __all__ = ["export_cornell"]
@@ -25,9 +34,11 @@ __all__ = ["export_cornell"]
 def export_cornell(
     dataset_dir: str | Path,
     out_dir: str | Path,
-    crop_size: int = 320,
+    crop_size: int = 224,
     min_positive: int = 1,
     skip_touching: bool = False,
+    margin: float = DEFAULT_MARGIN,
+    min_side: float = DEFAULT_MIN_SIDE,
 ) -> int:
     """Write the Cornell-layout stage-2 set of a simulated dataset; returns the number of samples.
 
@@ -35,24 +46,28 @@ def export_cornell(
         dataset_dir: a folder made by :func:`~stackgrasp.simulation.dataset.simulate_dataset`
             with grasp labels.
         out_dir: output folder (created).
-        crop_size: crop side in pixels (at most the image size).
+        crop_size: side of the written crops in pixels (the stage-2 ``input_size``).
         min_positive: objects with fewer successful grasps are left out.
         skip_touching: count successful grasps that touched other objects as negatives.
+        margin, min_side: the crop square (:func:`~stackgrasp.data.crop.crop_matrix`).
 
     Raises:
-        MissingFileError: if ``dataset_dir`` has no scene records.
-        StackgraspError: if the dataset was made without grasp labels.
+        MissingFileError: if ``dataset_dir`` has no scene records or an image is missing.
+        StackgraspError: if the dataset was made without grasp labels, or bad sizes.
     """
     import cv2
 
-    from stackgrasp.data.formats import read_depth_png, write_cornell_rects
+    from stackgrasp.data.crop import crop_object
+    from stackgrasp.data.formats import read_cornell_depth, read_cornell_image, read_depth_png, write_cornell_rects
+    from stackgrasp.data.transforms import transform_grasps
+    from stackgrasp.utils.io import write_bytes_atomic, write_json_atomic
 
     root = Path(dataset_dir)
     scenes = sorted((root / "scenes").glob("*.json"))
     if not scenes:
         raise MissingFileError(f"{root}: no scenes/*.json records (not a simulated dataset?)")
     if crop_size <= 0:
-        raise ValueError(f"export_cornell: crop_size must be positive, got {crop_size}")
+        raise StackgraspError(f"export_cornell: crop_size must be positive, got {crop_size}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     index: dict[str, Any] = {}
@@ -64,37 +79,33 @@ def export_cornell(
         any_grasps |= any("grasps" in o for o in rec["objects"])
         if not objects:
             continue
-        rgb = None
+        frame: tuple[np.ndarray, np.ndarray] | None = None
         for o in objects:
             pos = [g for g in o["grasps"] if g["success"] and not (skip_touching and g["touched_others"])]
             neg = [g for g in o["grasps"] if g not in pos]
             if len(pos) < min_positive or o["rbox"] is None:
                 continue
-            if rgb is None:
-                bgr = cv2.imread(str(root / rec["files"]["image"]), cv2.IMREAD_COLOR)
-                if bgr is None:
-                    raise MissingFileError(f"{root / rec['files']['image']}: missing or unreadable image")
-                depth = read_depth_png(root / rec["files"]["depth"])
-                rgb = bgr
-            H, W = rgb.shape[:2]
-            size = min(crop_size, H, W)
-            cx, cy = o["rbox"][0], o["rbox"][1]
-            x0 = int(np.clip(round(cx - size / 2), 0, W - size))
-            y0 = int(np.clip(round(cy - size / 2), 0, H - size))
+            if frame is None:
+                files = rec["files"]
+                image_path = root / files["image"]
+                if not image_path.is_file():
+                    raise MissingFileError(f"{image_path}: missing scene image")
+                depth = (read_cornell_depth(root / files["depth_float"]) if "depth_float" in files
+                         else read_depth_png(root / files["depth"]))
+                frame = read_cornell_image(image_path), depth
+            crop = crop_object(frame[0], frame[1], np.asarray(o["rbox"]), crop_size, "rgb", margin, min_side)
             sid = f"pcd{n:04d}"
             folder = out / f"{n // 100 + 1:02d}"
-            folder.mkdir(parents=True, exist_ok=True)
-            crop = np.ascontiguousarray(rgb[y0 : y0 + size, x0 : x0 + size])
-            ok, buf = cv2.imencode(".png", crop)
-            ok2, dbuf = cv2.imencode(".tiff", np.ascontiguousarray(depth[y0 : y0 + size, x0 : x0 + size], dtype=np.float32))
+            ok, buf = cv2.imencode(".png", np.ascontiguousarray(crop.rgb[..., ::-1]))
+            ok2, dbuf = cv2.imencode(".tiff", crop.depth)
             if not (ok and ok2):
                 raise StackgraspError("OpenCV could not encode a crop")
-            (folder / f"{sid}r.png").write_bytes(buf.tobytes())
-            (folder / f"{sid}d.tiff").write_bytes(dbuf.tobytes())
-            shift = np.array([x0, y0, 0.0, 0.0, 0.0])
+            write_bytes_atomic(folder / f"{sid}r.png", buf.tobytes())
+            write_bytes_atomic(folder / f"{sid}d.tiff", dbuf.tobytes())
 
             def rects(gs: list[dict]) -> np.ndarray:
-                return np.array([np.asarray(g["rect"]) - shift for g in gs], dtype=np.float64).reshape(-1, 5)
+                r = np.array([g["rect"] for g in gs], dtype=np.float64).reshape(-1, 5)
+                return transform_grasps(r, crop.matrix)
 
             write_cornell_rects(folder / f"{sid}cpos.txt", rects(pos))
             write_cornell_rects(folder / f"{sid}cneg.txt", rects(neg))
@@ -104,13 +115,17 @@ def export_cornell(
                 "instance_id": o["instance_id"],
                 "name": o["name"],
                 "category": o["category"],
-                "crop_offset": [x0, y0],
-                "crop_size": size,
+                "rbox": [float(v) for v in o["rbox"]],
+                "matrix": crop.matrix.tolist(),
+                "crop_side_px": crop.side,
+                "crop_size": int(crop_size),
+                "margin": float(margin),
+                "min_side": float(min_side),
                 "positives": len(pos),
                 "negatives": len(neg),
             }
             n += 1
     if not any_grasps:
         raise StackgraspError(f"{root}: the dataset has no grasp labels (make it with a grasp configuration)")
-    (out / "index.json").write_text(json.dumps(index, indent=1) + "\n")
+    write_json_atomic(out / "index.json", index, indent=1)
     return n

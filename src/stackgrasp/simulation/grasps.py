@@ -16,6 +16,7 @@ closing direction, ``w`` the opening along it, ``h`` the jaw size.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,11 +47,16 @@ class GraspConfig:
         min_tcp_height: lowest TCP height above the table top (metres).
         min_bite: the fingertips go at least this far below the object's top, even when the
             depth image shows neighbours that high under the pads (they are then pushed).
+        palm_clearance: the fingertips go at most ``finger_length - palm_clearance`` below the
+            object's top, so the palm does not land on a tall object.
         gripper: gripper geometry and motion.
-        alone: try each grasp on the object alone (the other objects moved out of the scene,
-            the fingers' stop height taken from the object and the table only): the
-            issue's Jacquard-style validity of a grasp on that object. ``False`` tries it in
-            the pile, so that grasps whose fingers hit neighbours fail (collision-aware labels).
+        alone: judge each grasp on the object as it lies, alone: every other object stays in
+            place (so a target lying on others keeps its support) but the gripper passes
+            through them (collision filtering), and the fingertips' height comes from the
+            object itself (no lower than its underside along the closing line, found by
+            upward rays with the others out of the way) and the table: the Jacquard-style
+            validity of a grasp on that object. ``False`` tries it in the pile, so that
+            grasps whose fingers hit neighbours fail (collision-aware labels).
     """
 
     trials_per_object: int = 12
@@ -61,6 +67,7 @@ class GraspConfig:
     depth_fraction: float = 0.6
     min_tcp_height: float = 0.0015
     min_bite: float = 0.008
+    palm_clearance: float = 0.005
     gripper: GripperConfig = field(default_factory=GripperConfig)
     alone: bool = True
 
@@ -152,8 +159,16 @@ def sample_grasp_candidates(
     rng: np.random.Generator,
     n: int,
     config: GraspConfig | None = None,
+    floor: Callable[[np.ndarray], float] | None = None,
 ) -> list[GraspCandidate]:
-    """Up to ``n`` candidates on one object's visible mask ``(H, W)`` bool, with the scene depth ``(H, W)`` metres."""
+    """Up to ``n`` candidates on one object's visible mask ``(H, W)`` bool, with the scene depth ``(H, W)`` metres.
+
+    ``floor``, if given, maps world points ``(k, 3)`` on a candidate's closing segment to the
+    lowest point (world z, metres) of the object above them (``-inf`` if none): the fingertips
+    then stay at least 2 mm above it, so they close on the object rather than under it when
+    nothing in the depth image stops them there (alone mode, where the fingers pass through
+    the object's supports).
+    """
     from stackgrasp.geometry import fit_rbox
 
     cfg = config or GraspConfig()
@@ -205,9 +220,16 @@ def sample_grasp_candidates(
         p_world = T[:3, :3] @ p_cam + T[:3, 3]
         # fingers stop above whatever the depth image shows under their pads (collision-aware depth)
         under = _highest_under_fingers(depth, camera, centre, d, perp, opening * px_per_m, gcfg.finger_thickness * px_per_m, 2 * half_h_px)
+        if floor is not None:
+            along = np.linspace(-0.5, 0.5, 9)[:, None, None] * (opening * px_per_m) * d
+            across = np.linspace(-half_h_px, half_h_px, 3)[None, :, None] * perp
+            line_px = (centre + along + across).reshape(-1, 2)
+            line_world = intr.backproject(line_px, np.full(len(line_px), z_top_cam)) @ T[:3, :3].T + T[:3, 3]
+            under = max(under, float(floor(line_world)))
         tcp = p_world.copy()
         z_top = p_world[2]
         bite = max(cfg.grasp_depth, cfg.depth_fraction * (z_top - under))  # below the equator of tall objects
+        bite = min(bite, gcfg.finger_length - cfg.palm_clearance)  # no deeper than the fingers reach: the palm stays above the top
         tcp[2] = min(max(cfg.min_tcp_height, z_top - bite, under + 0.002), z_top - cfg.min_bite)
         tcp[2] = max(tcp[2], cfg.min_tcp_height)
         d_world = T[:3, :3] @ np.array([d[0], d[1], 0.0])
@@ -245,17 +267,19 @@ def label_grasps(
             if not lab.top_layer:
                 continue
             mask = seg == lab.body
-            seen = np.where(mask, depth, table_depth).astype(depth.dtype) if cfg.alone else depth
-            cands = sample_grasp_candidates(mask, seen, camera, rng, cfg.trials_per_object, cfg)
+            others = {o.body for o in world.objects if o.body != lab.body}
+            pb.restoreState(stateId=state, physicsClientId=world.client)  # the scene as rendered, not as the last trial left it
+            if cfg.alone:
+                seen = np.where(mask, depth, table_depth).astype(depth.dtype)
+                _move_away(world, others)  # for the underside rays only; restored below
+                cands = sample_grasp_candidates(
+                    mask, seen, camera, rng, cfg.trials_per_object, cfg, floor=lambda pts, b=lab.body: _underside(world, b, pts)
+                )
+            else:
+                cands = sample_grasp_candidates(mask, depth, camera, rng, cfg.trials_per_object, cfg)
             for cand in cands:
                 pb.restoreState(stateId=state, physicsClientId=world.client)
-                if cfg.alone:
-                    for k, other in enumerate(world.objects):
-                        if other.body != lab.body:  # far away and below the table: out of reach
-                            pb.resetBasePositionAndOrientation(
-                                other.body, [100.0 + 2.0 * k, 100.0, -50.0], [0, 0, 0, 1], physicsClientId=world.client
-                            )
-                res = gripper.try_grasp(world, lab.body, cand.tcp, cand.yaw, cand.opening)
+                res = gripper.try_grasp(world, lab.body, cand.tcp, cand.yaw, cand.opening, ignore=others if cfg.alone else None)
                 results.append(GraspLabel(lab.instance_id, cand.rect, res.success, res.outcome, res.touched_others))
     finally:
         pb.restoreState(stateId=state, physicsClientId=world.client)
@@ -263,3 +287,24 @@ def label_grasps(
         pb.removeState(state, physicsClientId=world.client)
         pb.removeBody(gripper.body, physicsClientId=world.client)
     return results
+
+
+def _move_away(world: PileWorld, bodies: set[int]) -> None:
+    """Put ``bodies`` far away below the table (out of every ray's and camera's reach)."""
+    pb = import_pybullet()
+
+    for k, b in enumerate(sorted(bodies)):
+        pb.resetBasePositionAndOrientation(b, [100.0 + 2.0 * k, 100.0, -50.0], [0, 0, 0, 1], physicsClientId=world.client)
+
+
+def _underside(world: PileWorld, body: int, points: np.ndarray) -> float:
+    """Lowest world z (metres) where vertical rays up through ``points`` ``(k, 3)`` (from just above the
+    table top) first hit ``body``; ``-inf`` if none does. Other objects must be out of the way."""
+    pb = import_pybullet()
+
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    start = np.c_[pts[:, :2], np.full(len(pts), 0.0005)]
+    end = np.c_[pts[:, :2], np.full(len(pts), 1.0)]
+    hits = pb.rayTestBatch(start.tolist(), end.tolist(), physicsClientId=world.client)
+    z = [h[3][2] for h in hits if h[0] == body]
+    return float(min(z)) if z else -math.inf

@@ -7,8 +7,13 @@ the two fingertips at the level of their lowest point.
 
 A trial (:meth:`SimGripper.try_grasp`) is: open, appear above the grasp, descend, close with
 a force limit, lift, and check that the target came up held between both fingers. It records
-whether the gripper touched other objects on the way (the paper's "erroneous touches").
-Scene state is saved once and restored before every trial, so trials are independent.
+whether the gripper touched other objects on the way (the paper's "erroneous touches") and how
+far the target had moved when the gripper first touched it (a target that falls or slides
+before contact is not being judged as it lay). Bodies passed as ``ignore`` are made
+transparent to the gripper for the trial (PyBullet collision filtering): they keep supporting
+the target, but the fingers pass through them, which is how a grasp is judged on one object
+of a pile "alone". Scene state is saved once and restored before every trial, so trials are
+independent.
 """
 
 from __future__ import annotations
@@ -30,6 +35,9 @@ _PARK = (0.0, 0.0, 5.0)
 class GripperConfig:
     """Gripper geometry (metres), forces (N) and motion (m/s, s).
 
+    A trial starts ``approach_height`` above the grasp, or higher so that the fingertips are
+    ``clearance`` above the highest object the gripper can touch.
+
     ``finger_width`` is the pad size across the closing direction (the grasp rectangle's
     ``h``); ``max_opening`` the stroke (2F-85: 85 mm).
     """
@@ -46,6 +54,7 @@ class GripperConfig:
     finger_friction: float = 1.0
     move_force: float = 250.0
     approach_height: float = 0.06
+    clearance: float = 0.01
     lift_height: float = 0.08
     speed: float = 0.35
     close_time: float = 0.3
@@ -58,8 +67,9 @@ class GraspOutcome:
     """Result of one grasp trial.
 
     ``outcome`` is one of ``"success"``, ``"collision"`` (gripper overlaps something where it
-    appears), ``"blocked"`` (stopped before reaching the grasp depth), ``"empty"`` (closed
-    on nothing) or ``"slipped"`` (the target did not come up).
+    appears), ``"blocked"`` (stopped before reaching the grasp depth), ``"empty"`` (the jaws
+    closed on nothing) or ``"slipped"`` (the jaws stopped on something, but the target did not
+    come up held between both fingers).
     """
 
     success: bool
@@ -67,6 +77,9 @@ class GraspOutcome:
     touched_others: bool
     final_width: float
     lift: float
+    target_shift: float = 0.0
+    """How far (metres) the target's origin had moved when the gripper first touched it (at the
+    end of the descent if it never did): ~0 when the target is judged as it lay."""
 
 
 class SimGripper:
@@ -167,8 +180,11 @@ class SimGripper:
             )
 
     # -- motion ---------------------------------------------------------------------------
-    def _move_tcp(self, world, target: np.ndarray, yaw: float, others: set[int]) -> bool:
-        """Move the TCP in a straight line to ``target``; True if any body in ``others`` was touched."""
+    def _move_tcp(self, world, target: np.ndarray, yaw: float, others: set[int], on_step=None) -> bool:
+        """Move the TCP in a straight line to ``target``; True if any body in ``others`` was touched.
+
+        ``on_step``, if given, is called after every physics step (e.g. to watch for first contact).
+        """
         pb = import_pybullet()
 
         start = self.tcp_position()
@@ -180,10 +196,23 @@ class SimGripper:
             base, q = self._base_pose(p, yaw)
             pb.changeConstraint(self._constraint, base, jointChildFrameOrientation=q, maxForce=self.config.move_force, physicsClientId=self.client)
             pb.stepSimulation(physicsClientId=self.client)
+            if on_step is not None:
+                on_step()
             if not touched and k % 4 == 0:
                 touched = self._touching(others)
-        world.step(12)
+        for _ in range(12):
+            world.step(1)
+            if on_step is not None:
+                on_step()
         return touched or self._touching(others)
+
+    def set_ignored(self, bodies: set[int] | list[int], ignored: bool = True) -> None:
+        """Make the gripper pass through ``bodies`` (``ignored=True``) or collide with them again."""
+        pb = import_pybullet()
+
+        for b in bodies:
+            for link in (-1, 0, 1):
+                pb.setCollisionFilterPair(self.body, b, link, -1, int(not ignored), physicsClientId=self.client)
 
     def _touching(self, bodies: set[int]) -> bool:
         pb = import_pybullet()
@@ -212,37 +241,141 @@ class SimGripper:
                 break
 
     # -- a grasp trial -------------------------------------------------------------------
-    def try_grasp(self, world, target: int, tcp: np.ndarray, yaw: float, opening: float) -> GraspOutcome:
+    def try_grasp(
+        self, world, target: int, tcp: np.ndarray, yaw: float, opening: float, ignore: set[int] | None = None
+    ) -> GraspOutcome:
         """Attempt a top-down grasp of body ``target`` with the TCP at ``tcp`` (world) and the closing direction at ``yaw``.
 
-        Leaves the world in the state after the trial; restore it before the next one.
+        ``ignore``: bodies the gripper passes through during this trial (they still collide with
+        everything else, so a target resting on them keeps its support). Leaves the world in the
+        state after the trial (collision filtering restored); restore the state before the next one.
         """
+        ignore = set(ignore or ()) - {target}
+        self.set_ignored(ignore)
+        try:
+            return self._trial(world, target, np.asarray(tcp, dtype=np.float64), yaw, opening, ignore)
+        finally:
+            self.set_ignored(ignore, False)
+
+    def _trial(self, world, target: int, tcp: np.ndarray, yaw: float, opening: float, ignore: set[int]) -> GraspOutcome:
         pb = import_pybullet()
 
         cfg = self.config
-        others = {o.body for o in world.objects if o.body != target} | {world.table}
-        tcp = np.asarray(tcp, dtype=np.float64)
-        pre = tcp + [0.0, 0.0, cfg.approach_height]
+        others = {o.body for o in world.objects if o.body != target} - ignore
+        target_obj = next(o for o in world.objects if o.body == target)
+        p_start = world.pose(target_obj)[0]
+        # the pre-grasp pose: approach_height above the grasp, and the fingertips clear of every
+        # object the gripper can hit (a tall object must not start inside the open jaws)
+        top = max((float(world.aabb(o)[1][2]) for o in world.objects if o.body not in ignore), default=0.0)
+        pre = np.array([tcp[0], tcp[1], max(tcp[2] + cfg.approach_height, top + cfg.clearance)])
         self.teleport(pre, yaw, opening)
         pb.performCollisionDetection(physicsClientId=self.client)
-        if pb.getContactPoints(bodyA=self.body, physicsClientId=self.client) or any(
-            pb.getClosestPoints(self.body, o.body, 0.0, physicsClientId=self.client) for o in world.objects
+        contacts = [c for c in pb.getContactPoints(bodyA=self.body, physicsClientId=self.client) if c[2] not in ignore]
+        if contacts or any(
+            pb.getClosestPoints(self.body, o.body, 0.0, physicsClientId=self.client) for o in world.objects if o.body not in ignore
         ):
             return GraspOutcome(False, "collision", True, self.width(), 0.0)
-        touched = self._move_tcp(world, tcp, yaw, others - {world.table})
+        shift: list[float] = []
+
+        def watch() -> None:  # the target's displacement at the first gripper contact with it
+            if not shift and pb.getContactPoints(bodyA=self.body, bodyB=target, physicsClientId=self.client):
+                shift.append(float(np.linalg.norm(world.pose(target_obj)[0] - p_start)))
+
+        touched = self._move_tcp(world, tcp, yaw, others, on_step=watch)
+        target_shift = shift[0] if shift else float(np.linalg.norm(world.pose(target_obj)[0] - p_start))
         if np.linalg.norm(self.tcp_position() - tcp) > cfg.reach_tolerance:
-            return GraspOutcome(False, "blocked", touched, self.width(), 0.0)
+            return GraspOutcome(False, "blocked", touched, self.width(), 0.0, target_shift)
         self._hold_fingers(0.0, cfg.grip_force)
         self._close(world)
-        z0 = world.pose(next(o for o in world.objects if o.body == target))[0][2]
-        touched |= self._move_tcp(world, tcp + [0.0, 0.0, cfg.lift_height], yaw, others - {world.table})
+        closed_width = self.width()
+        z0 = world.pose(target_obj)[0][2]
+        touched |= self._move_tcp(world, tcp + [0.0, 0.0, cfg.lift_height], yaw, others)
         world.step(int(cfg.hold_time / world.config.time_step))
         width = self.width()
-        z1 = world.pose(next(o for o in world.objects if o.body == target))[0][2]
+        z1 = world.pose(target_obj)[0][2]
         lift = float(z1 - z0)
         left, right = self._finger_contacts(target)
-        if width < 0.001:
-            return GraspOutcome(False, "empty", touched, width, lift)
+        if closed_width < 0.001:  # the jaws met: nothing between them when they closed
+            return GraspOutcome(False, "empty", touched, width, lift, target_shift)
         if lift > 0.5 * cfg.lift_height and left and right:
-            return GraspOutcome(True, "success", touched, width, lift)
-        return GraspOutcome(False, "slipped", touched, width, lift)
+            return GraspOutcome(True, "success", touched, width, lift, target_shift)
+        return GraspOutcome(False, "slipped", touched, width, lift, target_shift)
+
+    # -- arm-style motion (used by stackgrasp.robot.sim) ------------------------------------
+    # The tool frame of stackgrasp.robot (DESIGN.md 8): origin at the TCP, z = approach (the
+    # palm's -z), y = closing direction (the palm's y), x = y cross z (the palm's -x). So
+    # T_body_tool is a half turn about the palm's y axis with the TCP tcp_offset below the
+    # palm centre, and a top-down tool pose with closing direction at yaw is exactly the palm
+    # pose that teleport(tcp, yaw, ...) sets.
+
+    @property
+    def T_body_tool(self) -> np.ndarray:
+        """The tool frame in the palm (body) frame, ``(4, 4)``."""
+        T = np.diag([-1.0, 1.0, -1.0, 1.0])
+        T[2, 3] = -self._tcp_offset
+        return T
+
+    def _body_pose_for_tool(self, T_world_tool: np.ndarray) -> tuple[list[float], tuple[float, float, float, float]]:
+        T = np.asarray(T_world_tool, dtype=np.float64) @ np.linalg.inv(self.T_body_tool)
+        return T[:3, 3].tolist(), matrix_to_quaternion(T[:3, :3])
+
+    def tool_pose(self) -> np.ndarray:
+        """The current tool pose ``T_world_tool`` ``(4, 4)`` (from the palm's pose)."""
+        from stackgrasp.simulation.meshes import quaternion_to_matrix
+
+        pb = import_pybullet()
+
+        p, q = pb.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
+        T = np.eye(4)
+        T[:3, :3] = quaternion_to_matrix(q)
+        T[:3, 3] = p
+        return T @ self.T_body_tool
+
+    def command_tool_pose(self, T_world_tool: np.ndarray) -> None:
+        """Point the palm's force-limited constraint at the tool pose ``T_world_tool`` (nothing is stepped)."""
+        pb = import_pybullet()
+
+        base, q = self._body_pose_for_tool(T_world_tool)
+        self._orn = q
+        pb.changeConstraint(self._constraint, base, jointChildFrameOrientation=q, maxForce=self.config.move_force, physicsClientId=self.client)
+
+    def teleport_tool(self, T_world_tool: np.ndarray, opening: float) -> None:
+        """Put the tool at ``T_world_tool`` at rest, fingers ``opening`` metres apart; the constraint then holds it there."""
+        pb = import_pybullet()
+
+        base, q = self._body_pose_for_tool(T_world_tool)
+        pb.resetBasePositionAndOrientation(self.body, base, q, physicsClientId=self.client)
+        pb.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
+        half = float(np.clip(opening / 2, 0.0, self.config.max_opening / 2))
+        for j in (0, 1):
+            pb.resetJointState(self.body, j, half, 0.0, physicsClientId=self.client)
+        self.drive_fingers(2 * half, self.config.grip_force * 4)
+        self.command_tool_pose(T_world_tool)
+
+    def drive_fingers(self, opening: float, force: float) -> None:
+        """Drive both fingers (position control at ``finger_speed``) towards ``opening`` metres apart, each with at most ``force`` N."""
+        self._hold_fingers(float(np.clip(opening / 2, 0.0, self.config.max_opening / 2)), float(force))
+
+    def opening_rate(self) -> float:
+        """How fast the opening changes (m/s, positive = opening): the sum of the two finger joints' velocities.
+
+        The fingers are independent joints, so a held object can slide sideways with both of
+        them while the opening stays put; this rate ignores that drift.
+        """
+        pb = import_pybullet()
+
+        return float(sum(pb.getJointState(self.body, j, physicsClientId=self.client)[1] for j in (0, 1)))
+
+    def finger_contacts(self, body: int) -> tuple[bool, bool]:
+        """Whether each finger (first, second) touches ``body`` in the last step's contacts."""
+        return self._finger_contacts(body)
+
+    def constraint_load(self) -> tuple[float, float]:
+        """Force (N) and torque (N m) magnitudes the palm's constraint applied in the last step.
+
+        About the gripper's weight plus its acceleration in free motion; at ``move_force`` when blocked.
+        """
+        pb = import_pybullet()
+
+        f = np.asarray(pb.getConstraintState(self._constraint, physicsClientId=self.client), dtype=np.float64)
+        return float(np.linalg.norm(f[:3])), float(np.linalg.norm(f[3:6]))

@@ -1,0 +1,123 @@
+"""``stackgrasp demo``: one simulated pile cleared end to end with the committed models.
+
+A pile of ``n_objects`` (default 5) is built from ``seed``, the loop runs on the simulated cell
+with the learned pipeline (``--perception models``; never an oracle), and the run folder gets,
+besides the loop's own files (``config.json``, ``attempts.jsonl``, ``summary.json``, frames),
+an annotated frame per step (``frames/NNN_overlay.png``) and ``contact_sheet.png`` (all steps,
+four per row). A line per step goes to ``echo``.
+
+Models (:func:`resolve_models`): the pipeline's defaults (``models/sim-detector.pt``,
+``models/sim-grasp.pt``); while ``sim-grasp.pt`` is not committed, the Cornell-trained
+``models/cornell-rgd.pt`` stands in for stage 2 (and a note says so).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+from stackgrasp.errors import MissingFileError, StackgraspError
+from stackgrasp.loop.records import AttemptRecord
+from stackgrasp.loop.report import contact_sheet
+from stackgrasp.loop.runlog import ROWS
+from stackgrasp.loop.sequential import LoopConfig, LoopResult, run_cell
+from stackgrasp.pipeline import PipelineConfig, default_weights, load_pipeline, resolve_weights
+from stackgrasp.visualize import save_rgb
+
+__all__ = ["default_max_attempts", "format_step", "resolve_models", "run_demo"]
+
+FALLBACK_GRASP = "cornell-rgd.pt"
+
+
+def resolve_models(detector: str | PathLike[str] | None, grasp: str | PathLike[str] | None) -> tuple[Path, Path, list[str]]:
+    """The two checkpoint files to use and notes about the choice (module docstring).
+
+    Raises:
+        MissingFileError: a given file, or every default, is missing.
+    """
+    notes: list[str] = []
+    det = resolve_weights(detector, "detector")
+    if grasp is None and not default_weights("grasp").is_file():
+        fallback = default_weights("grasp").with_name(FALLBACK_GRASP)
+        if not fallback.is_file():
+            resolve_weights(None, "grasp")  # raises the pipeline's message
+        notes.append(f"{default_weights('grasp').name} is not trained yet: stage 2 uses {fallback} (a Cornell-trained model)")
+        return det, fallback, notes
+    return det, resolve_weights(grasp, "grasp"), notes
+
+
+def default_max_attempts(n_objects: int) -> int:
+    """Attempt limit of a pile of ``n`` objects in the demo and ``bench sim``: ``2 n + 2``."""
+    return 2 * int(n_objects) + 2
+
+
+def format_step(rec: AttemptRecord) -> str:
+    """One line per step: ``attempt 2  success    pen_ballpoint  (pen 0.93)  grasp 0.71 ...``."""
+    if rec.attempt is None:
+        return f"step {rec.index}: {rec.outcome}: {rec.cause}"
+    parts = [f"attempt {rec.attempt}", f"{rec.outcome:<13}"]
+    if rec.target:
+        truth = f"{rec.truth['name']} " if rec.truth and rec.truth.get("name") else ""
+        parts.append(f"{truth}({rec.target['name']} {rec.target['score']:.2f})")
+    if rec.grasp:
+        x, y, z = (row[3] for row in rec.grasp["T_base_grasp"][:3])
+        parts.append(f"grasp {rec.grasp['score']:.2f} at ({x:+.3f}, {y:+.3f}, {z:+.3f}) m, opening {1e3 * rec.grasp['opening_m']:.0f} mm")
+    if rec.erroneous_touches is not None:
+        parts.append(f"erroneous touches {rec.erroneous_touches['count']}")
+    if "step" in rec.timings_ms:
+        parts.append(f"[{rec.timings_ms['step'] / 1e3:.1f} s]")
+    line = "  ".join(parts)
+    return line if rec.outcome == "success" else f"{line}  -- {rec.cause}"
+
+
+def run_demo(
+    out_dir: str | PathLike[str] | None = None,
+    n_objects: int = 5,
+    seed: int = 0,
+    detector_weights: str | PathLike[str] | None = None,
+    grasp_weights: str | PathLike[str] | None = None,
+    collision_aware: str = "off",
+    echo: Callable[[str], None] = print,
+) -> tuple[LoopResult, Path]:
+    """Clear one simulated pile (module docstring); returns the loop's result and the contact sheet's path.
+
+    Raises:
+        MissingFileError / StackgraspError: missing or mismatched model files, a pile size
+        the simulator cannot build, a run folder that already holds another run.
+    """
+    from stackgrasp.robot.sim import SimCell
+
+    from stackgrasp.simulation.objects import CATALOGUE
+
+    if isinstance(n_objects, bool) or not isinstance(n_objects, int) or not 1 <= n_objects <= len(CATALOGUE):
+        raise StackgraspError(f"--objects: a pile of 1..{len(CATALOGUE)} objects (the simulator has {len(CATALOGUE)} instances), got {n_objects!r}")
+    out = Path(out_dir) if out_dir is not None else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    if (out / ROWS).exists():
+        raise StackgraspError(f"{out}: already holds a run ({ROWS}); choose another --out")
+    det, grasp, notes = resolve_models(detector_weights, grasp_weights)
+    for note in notes:
+        echo(f"note: {note}")
+    pipe = load_pipeline(det, grasp, PipelineConfig(collision_aware=collision_aware))
+    t0 = time.perf_counter()
+    with SimCell.from_pile(n_objects, seed) as cell:
+        echo(f"pile of {n_objects} objects (seed {seed}): {', '.join(s.name for s in cell.object_states())}")
+        cfg = LoopConfig.for_cell(cell.config.motion, max_attempts=default_max_attempts(n_objects), save_overlays=True)
+        info: dict[str, Any] = {"command": "demo", "seed": seed, "n_objects_requested": n_objects,
+                                "models": {"detector": str(det), "grasp": str(grasp)}, "notes": notes,
+                                "pipeline": asdict(pipe.config)}
+        res = run_cell(cell, pipe, cfg, run_dir=out, run_info=info, on_step=lambda r: echo(format_step(r)))
+    overlays = [r.frame["overlay"] for r in res.rows if r.frame.get("overlay")]
+    if not overlays:
+        raise MissingFileError(f"{out}: the run saved no annotated frames")
+    from stackgrasp.data.detection import read_rgb
+
+    sheet = out / "contact_sheet.png"
+    save_rgb(sheet, contact_sheet([read_rgb(out / p) for p in overlays], cols=4))
+    s = res.summary
+    echo(f"{s['placed']}/{s['n_objects']} objects in the bin in {s['attempts']} attempts "
+         f"({s['stop_reason']}; {time.perf_counter() - t0:.0f} s); run folder {out}")
+    return res, sheet

@@ -1,0 +1,72 @@
+"""The poses of one pick, from a grasp pose ``T_base_grasp`` (DESIGN.md section 8).
+
+The hand frame follows the grasp frame's convention (z = approach into the scene, y = closing
+direction, origin at the TCP), so a grasp pose is directly an arm target. With ``a`` the
+approach axis (the third column of the rotation) and ``t`` the grasp position:
+
+* pre-grasp: the grasp orientation at ``t - pre_grasp_height * a`` (above the grasp, backed
+  off along the approach);
+* grasp: ``T_base_grasp`` itself (the descent runs along ``a``);
+* lift: the grasp orientation at ``t + lift_height * e_z`` (straight up in the base frame,
+  whatever the approach);
+* carry: from the lift pose straight up to ``carry_height`` (when it is lower), then across at
+  that height to above the place pose, in the place pose's orientation (:func:`carry_waypoints`);
+* place: the cell's place pose above the bin.
+
+Poses are ``(4, 4)`` float64 homogeneous matrices; heights in metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stackgrasp.pipeline.frames import check_rigid
+
+__all__ = ["PickPoses", "carry_waypoints", "lift_pose", "pick_poses", "pre_grasp_pose"]
+
+
+def pre_grasp_pose(T_base_grasp: np.ndarray, height: float) -> np.ndarray:
+    """The grasp pose backed off by ``height`` metres against its approach axis (``t - height * z``)."""
+    T = np.array(T_base_grasp, dtype=np.float64)
+    T[:3, 3] = T[:3, 3] - height * T[:3, 2]
+    return T
+
+
+def lift_pose(T_base_grasp: np.ndarray, height: float) -> np.ndarray:
+    """The grasp pose raised by ``height`` metres along the base frame's +z."""
+    T = np.array(T_base_grasp, dtype=np.float64)
+    T[2, 3] += height
+    return T
+
+
+@dataclass(frozen=True)
+class PickPoses:
+    """The arm targets of one pick, in the order they are sent."""
+
+    pre_grasp: np.ndarray
+    grasp: np.ndarray
+    lift: np.ndarray
+    place: np.ndarray
+
+
+def pick_poses(T_base_grasp: np.ndarray, place_pose: np.ndarray, pre_grasp_height: float, lift_height: float) -> PickPoses:
+    """The :class:`PickPoses` of a grasp (module docstring)."""
+    T = check_rigid(T_base_grasp, "T_base_grasp")
+    return PickPoses(pre_grasp_pose(T, pre_grasp_height), T.copy(), lift_pose(T, lift_height), np.array(place_pose, dtype=np.float64))
+
+
+def carry_waypoints(lift: np.ndarray, place: np.ndarray, carry_height: float) -> list[np.ndarray]:
+    """The transfer's intermediate poses from ``lift`` to ``place`` (module docstring); those already
+    at their height are left out, so a lift and place above ``carry_height`` give none."""
+    out = []
+    up = np.array(lift, dtype=np.float64)
+    if up[2, 3] < carry_height:
+        up[2, 3] = carry_height
+        out.append(up)
+    across = np.array(place, dtype=np.float64)
+    if across[2, 3] < carry_height:
+        across[2, 3] = carry_height
+        out.append(across)
+    return out

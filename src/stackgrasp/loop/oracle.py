@@ -1,0 +1,118 @@
+"""Oracle perception: the simulator's truth in place of a stage, to see where the losses come from.
+
+Both oracles have the pipeline's call signature, so the loop runs them like the pipeline. They
+are for measurement only (``bench sim --perception``); the demo and ``--perception models``
+never use them (DESIGN.md 8).
+
+* :class:`OracleDetection` (``oracle-detection``): stage 1 replaced by the true top-layer
+  objects of the frame (:func:`oracle_detections`); stage 2 and the 3D steps are the pipeline's.
+* :class:`OracleGrasps` (``oracle``): also the grasps: the target's grasps that the simulated
+  gripper validated in the current state, lifted to 3D by the pipeline
+  (:meth:`~stackgrasp.pipeline.GraspPipeline.lift_grasps`, so the depth rule and the
+  collision-aware order still apply).
+
+Oracle detections. Every labelled object of the last capture with a visible box that is top
+layer, scored by its visible pixels over the largest visible count (1 for the most visible; its
+box is the visible mask's), best first, ties by body id. When no object is top layer (e.g. two
+objects each covering a corner of the other), the single most visible object is taken, so the
+loop does not stop on a pile the truth says is still there. ``OracleGrasps`` then takes as target
+the first object in that order that has validated grasps, keeping the cell's order of its
+grasps (scores 1 down to 0.5 in that order).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from stackgrasp.errors import StackgraspError
+from stackgrasp.loop.referee import TruthLabelLike
+from stackgrasp.pipeline import GraspPipeline, PipelineResult
+
+__all__ = ["OracleDetection", "OracleGrasps", "oracle_detections"]
+
+
+class _Truth(Protocol):
+    def frame_truth(self) -> Sequence[TruthLabelLike]: ...
+
+
+class _ValidatingCell(_Truth, Protocol):
+    def validated_grasps(self, body: int) -> np.ndarray: ...
+
+
+def _visible(t: Any) -> float:
+    v = getattr(t, "visible_pixels", None)
+    return float(v) if v is not None else float(t.rbox[2] * t.rbox[3])
+
+
+def oracle_detections(truth: Sequence[TruthLabelLike], class_names: Sequence[str]) -> tuple[dict[str, np.ndarray], list[int]]:
+    """Detections ``{'boxes', 'scores', 'labels'}`` of the true top-layer objects (module docstring) and their bodies.
+
+    Raises:
+        StackgraspError: an object category the detector's class names do not hold.
+    """
+    seen = [t for t in truth if t.rbox is not None]
+    top = [t for t in seen if t.top_layer]
+    if not top and seen:
+        top = [max(seen, key=lambda t: (getattr(t, "visible_ratio", 0.0), -int(t.body)))]
+    top.sort(key=lambda t: (-_visible(t), int(t.body)))
+    names = list(class_names)
+    missing = sorted({t.category for t in top} - set(names))
+    if missing:
+        raise StackgraspError(f"oracle detection: categories {missing} are not among the detector's classes {names}")
+    best = max((_visible(t) for t in top), default=1.0) or 1.0
+    det = {
+        "boxes": np.array([np.asarray(t.rbox, np.float64) for t in top]).reshape(-1, 5),
+        "scores": np.array([_visible(t) / best for t in top], np.float32),
+        "labels": np.array([names.index(t.category) for t in top], np.int64),
+    }
+    return det, [int(t.body) for t in top]
+
+
+class OracleDetection:
+    """The pipeline with stage 1 replaced by :func:`oracle_detections` of ``cell.frame_truth()``."""
+
+    def __init__(self, pipeline: GraspPipeline, cell: _Truth) -> None:
+        self.pipeline, self.cell = pipeline, cell
+
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: Any, T_base_cam: np.ndarray) -> PipelineResult:
+        det, _ = oracle_detections(self.cell.frame_truth(), self.pipeline.class_names)
+        return self.pipeline(rgb, depth, intrinsics, T_base_cam, detections=det)
+
+
+def _take_first(det: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
+    order = [k] + [i for i in range(len(det["scores"])) if i != k]
+    return {key: v[order] for key, v in det.items()}
+
+
+class OracleGrasps:
+    """Oracle detections and the target's validated grasps (``cell.validated_grasps``), lifted by the pipeline."""
+
+    def __init__(self, pipeline: GraspPipeline, cell: _ValidatingCell) -> None:
+        self.pipeline, self.cell = pipeline, cell
+
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: Any, T_base_cam: np.ndarray) -> PipelineResult:
+        t0 = time.perf_counter()
+        det, bodies = oracle_detections(self.cell.frame_truth(), self.pipeline.class_names)
+        times = {"stage1": 0.0, "crop": 0.0, "stage2": 0.0, "depth_3d": 0.0}
+        if not bodies:
+            return PipelineResult(det, list(self.pipeline.class_names), None, [], {**times, "total": 1e3 * (time.perf_counter() - t0)})
+        k, rects = 0, np.zeros((0, 5))
+        for i, body in enumerate(bodies):
+            rects = np.asarray(self.cell.validated_grasps(body), np.float64).reshape(-1, 5)
+            if len(rects):
+                k = i
+                break
+        det = _take_first(det, k)
+        times["stage2"] = 1e3 * (time.perf_counter() - t0)
+        t = time.perf_counter()
+        grasps = []
+        if len(rects):
+            scores = np.linspace(1.0, 0.5, len(rects))
+            grasps = self.pipeline.lift_grasps(rects, scores, depth, intrinsics, T_base_cam, det["boxes"][0])
+        times["depth_3d"] = 1e3 * (time.perf_counter() - t)
+        times["total"] = 1e3 * (time.perf_counter() - t0)
+        return PipelineResult(det, list(self.pipeline.class_names), 0, grasps, times, {"candidates": len(rects), "kept": len(grasps)})

@@ -1,0 +1,458 @@
+"""The sequential pile-clearing loop: the paper's Algorithm 1 on the robot interfaces.
+
+One step::
+
+    move to the observation pose -> capture -> T_base_cam = arm.pose() @ T_hand_eye
+    -> perception(rgb, depth, intrinsics, T_base_cam)
+    -> no top object: stop
+    -> the grasp of rank ``grasp_rank`` (0: the pipeline's best) on the target;
+       none: a failed attempt (``no_grasp``), observe again
+    -> pre-grasp pose (backed off along the approach), open to the grasp's opening (the pipeline's, clamped to the stroke)
+    -> descend along the approach to the grasp pose, close
+    -> lift straight up (base z) -> carry (up to the carry height, across at it) to the place
+       pose -> open (release)
+    -> back to the observation pose; judge the attempt; log it
+
+The loop sees only a :class:`~stackgrasp.robot.interfaces.Camera`, an
+:class:`~stackgrasp.robot.interfaces.Arm`, a :class:`~stackgrasp.robot.interfaces.Gripper` and
+a perception callable with the pipeline's call signature (the pipeline itself, or an oracle of
+:mod:`stackgrasp.loop.oracle`). It stops when nothing is detected, after ``max_attempts``
+attempts, after ``max_consecutive_failures`` failed attempts in a row, or on a
+:class:`~stackgrasp.robot.interfaces.RobotError`.
+
+Outcomes. With a :class:`~stackgrasp.loop.referee.Referee` (the simulated cell) the outcome
+and the erroneous touches come from the simulator's truth (:mod:`stackgrasp.loop.referee`);
+the loop names the phases (``observe``, ``approach``, ``descend``, ``close``, ``lift``,
+``carry``, ``release``, ``retreat``) so contacts are attributed. Without one (a real cell) the
+gripper decides (its object bit, or jaws stopped wider than ``held_width``): not holding after closing = ``missed``; holding after closing
+but not after the lift, or not at the place pose = ``slipped``; holding at the place pose =
+``success``. When the gripper holds nothing after the lift, the carry is skipped.
+
+Motion failures. Pre-grasp not reached: ``blocked`` (nothing closes; the arm retreats). Descent
+stopped short by contact: the gripper closes where it stopped (a force-limited stop, as on the
+real cell) and the row says so in ``moves``. A pick pose the arm's safety gate refuses
+(:class:`~stackgrasp.robot.limits.LimitError`: outside the workspace box, too tilted) is not
+reached either: refused pre-grasp or grasp poses make the attempt ``blocked`` (the row's
+``refused`` says which limit); refused lift or carry poses are skipped. Any other
+:class:`~stackgrasp.robot.interfaces.RobotError`, or a refused observation or retreat pose,
+stops the loop.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from os import PathLike
+from typing import Any, Protocol
+
+import numpy as np
+
+from stackgrasp.loop import referee as R
+from stackgrasp.loop.motion import carry_waypoints, lift_pose, pick_poses
+from stackgrasp.loop.records import AttemptRecord, summarize
+from stackgrasp.loop.runlog import RunLog
+from stackgrasp.pipeline.frames import check_rigid
+from stackgrasp.robot.interfaces import Arm, Camera, CameraFrame, Gripper, RobotError
+from stackgrasp.robot.limits import LimitError
+from stackgrasp.simulation.camera import CameraIntrinsics
+
+__all__ = ["LoopConfig", "LoopResult", "Perception", "run_cell", "run_loop"]
+
+
+class Perception(Protocol):
+    """The pipeline's call: ``(rgb, depth, intrinsics, T_base_cam) -> PipelineResult``.
+
+    The result needs ``detections`` (``boxes``/``scores``/``labels``), ``class_names``,
+    ``target`` (index or ``None``), ``grasps`` (best first, each with ``rect_px``, ``score``,
+    ``T_base_grasp``, ``T_cam_grasp``, ``opening_m``, ``depth_m``, ``depth_rule``, ``too_wide``,
+    ``collision``, ``clearance_m``) and ``timings_ms``.
+    """
+
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_cam: np.ndarray) -> Any: ...
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Limits, motion and logging of the loop (metres, m/s, m/s^2, newtons).
+
+    Attributes:
+        max_attempts: stop after this many attempts.
+        max_consecutive_failures: stop after this many failed attempts in a row.
+        pre_grasp_height: back-off of the pre-grasp pose along the approach.
+        lift_height: lift above the grasp pose, base z.
+        carry_height: lowest TCP height (base z) of the transfer to the place pose.
+        close_force: gripper force (``None``: the gripper's default).
+        speed, acceleration: transfers (observe, pre-grasp, carry, place, retreat).
+        approach_speed, approach_acceleration: the descent to the grasp pose and the lift.
+        held_width: the jaws count as holding something when the gripper's object bit says so
+            *or* they stopped wider than this (metres). A bit that drops while an object creeps
+            in the jaws (the simulated 2F-85 wants the fingers at rest) would otherwise make the
+            loop skip the carry of an object it holds.
+        grasp_rank: which of the pipeline's ranked grasps to execute (0 = best; when fewer
+            exist, the last).
+        match_iou: least IoU for the referee to identify the target object.
+        detection_iou: IoU above which a target counts as correctly detected (Table 5: 0.5).
+        save_frames: write each capture (colour + 16-bit depth) into the run folder.
+        save_overlays: also write an annotated frame per step (detections, target, grasp).
+    """
+
+    max_attempts: int = 20
+    max_consecutive_failures: int = 3
+    pre_grasp_height: float = 0.08
+    lift_height: float = 0.10
+    carry_height: float = 0.25
+    close_force: float | None = None
+    speed: float = 0.5
+    acceleration: float = 1.5
+    approach_speed: float = 0.1
+    approach_acceleration: float = 0.5
+    held_width: float = 0.002
+    grasp_rank: int = 0
+    match_iou: float = 0.25
+    detection_iou: float = 0.5
+    save_frames: bool = True
+    save_overlays: bool = False
+
+    def __post_init__(self) -> None:
+        from stackgrasp.errors import StackgraspError
+
+        if self.max_attempts < 1 or self.max_consecutive_failures < 1:
+            raise StackgraspError(
+                f"LoopConfig: max_attempts and max_consecutive_failures must be >= 1, got {self.max_attempts}, {self.max_consecutive_failures}"
+            )
+        for name in ("pre_grasp_height", "lift_height", "speed", "acceleration", "approach_speed", "approach_acceleration"):
+            if not getattr(self, name) > 0:
+                raise StackgraspError(f"LoopConfig.{name}: must be > 0, got {getattr(self, name)}")
+        if self.grasp_rank < 0:
+            raise StackgraspError(f"LoopConfig.grasp_rank: must be >= 0, got {self.grasp_rank}")
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def for_cell(cls, motion: Any, **overrides: Any) -> "LoopConfig":
+        """The config with a cell's motion settings (e.g. ``SimCellConfig.motion``: the fields of the same
+        names: speeds, accelerations, pre-grasp, lift and carry heights), then ``overrides``."""
+        names = ("speed", "acceleration", "approach_speed", "approach_acceleration", "pre_grasp_height", "lift_height", "carry_height")
+        return cls(**{**{n: getattr(motion, n) for n in names if hasattr(motion, n)}, **overrides})
+
+
+@dataclass
+class LoopResult:
+    """Rows (one per step), the run's summary (:func:`stackgrasp.loop.records.summarize`) and where it was logged."""
+
+    rows: list[AttemptRecord]
+    summary: dict[str, Any]
+    run_dir: str | None = None
+
+    @property
+    def stop_reason(self) -> str:
+        return str(self.summary["stop_reason"])
+
+
+def _pose_json(T: np.ndarray) -> list:
+    return np.asarray(T, dtype=np.float64).round(6).tolist()
+
+
+def _grasp_json(g: Any, rank: int) -> dict[str, Any]:
+    d = g.to_dict()
+    return {"rank": rank, **d, "T_cam_grasp": _pose_json(g.T_cam_grasp), "T_base_grasp": _pose_json(g.T_base_grasp)}
+
+
+def _timings_json(t: Mapping[str, float]) -> dict[str, float]:
+    return {k: round(float(v), 3) for k, v in t.items()}
+
+
+def _bodies_json(bodies: Sequence[int], names: Mapping[int, str]) -> list[dict[str, Any]]:
+    return [{"body": int(b), "name": names.get(int(b), str(b))} for b in bodies]
+
+
+@dataclass
+class _Ctx:
+    camera: Camera
+    arm: Arm
+    gripper: Gripper
+    perceive: Perception
+    T_hand_eye: np.ndarray
+    observation_pose: np.ndarray
+    place_pose: np.ndarray
+    cfg: LoopConfig
+    referee: R.Referee | None
+    log: RunLog | None
+    motion_s: float = 0.0
+    last_rgb: np.ndarray | None = None
+
+    def phase(self, name: str) -> None:
+        if self.referee is not None:
+            self.referee.set_phase(name)
+
+    def move(self, T: np.ndarray, slow: bool = False) -> bool:
+        t0 = time.perf_counter()
+        speed, acc = (self.cfg.approach_speed, self.cfg.approach_acceleration) if slow else (self.cfg.speed, self.cfg.acceleration)
+        try:
+            return bool(self.arm.move_to(T, speed, acc))
+        finally:
+            self.motion_s += time.perf_counter() - t0
+
+    def holding(self, grip: dict[str, Any], when: str) -> bool:
+        """Whether the jaws hold something (the sensor's bit, or stopped wider than ``held_width``); logged in ``grip``."""
+        bit, width = bool(self.gripper.holding()), float(self.gripper.width())
+        held = bit or width > self.cfg.held_width
+        grip[f"sensor_{when}"], grip[f"width_{when}_m"], grip[f"holding_{when}"] = bit, width, held
+        return held
+
+    def pick_move(self, T: np.ndarray, rec: AttemptRecord, name: str, slow: bool = False) -> bool:
+        """A move of the pick itself: one the safety gate refuses counts as not reached (the row says why)."""
+        try:
+            rec.moves[name] = self.move(T, slow)
+        except LimitError as err:
+            rec.moves[name] = False
+            rec.refused = f"{name}: {err}"
+        return rec.moves[name]
+
+    def retreat(self, moves: dict[str, bool]) -> None:
+        """Straight up from wherever the tool is, then to the observation pose."""
+        self.phase("retreat")
+        self.move(lift_pose(self.arm.pose(), self.cfg.lift_height))
+        moves["retreat"] = self.move(self.observation_pose)
+
+
+@dataclass
+class _Observation:
+    frame: CameraFrame
+    T_base_cam: np.ndarray
+    result: Any
+    truth: Sequence[Any] = field(default_factory=list)
+    before: Sequence[Any] = field(default_factory=list)
+    capture_ms: float = 0.0
+
+
+def _observe(ctx: _Ctx, moves: dict[str, bool]) -> _Observation:
+    ctx.phase("observe")
+    moves["observe"] = ctx.move(ctx.observation_pose)
+    t0 = time.perf_counter()
+    frame = ctx.camera.capture()
+    ctx.last_rgb = frame.rgb
+    capture_ms = (time.perf_counter() - t0) * 1e3
+    T_base_cam = ctx.arm.pose() @ ctx.T_hand_eye
+    truth = list(ctx.referee.frame_truth()) if ctx.referee is not None else []
+    before = list(ctx.referee.object_states()) if ctx.referee is not None else []
+    result = ctx.perceive(frame.rgb, frame.depth, frame.intrinsics, T_base_cam)
+    return _Observation(frame, T_base_cam, result, truth, before, capture_ms)
+
+
+def _describe_target(ctx: _Ctx, obs: _Observation, rec: AttemptRecord) -> R.TargetMatch | None:
+    res = obs.result
+    det, names = res.detections, list(res.class_names)
+    k = int(res.target)
+    label = int(np.asarray(det["labels"]).reshape(-1)[k])
+    name = names[label] if 0 <= label < len(names) else str(label)
+    box = np.asarray(det["boxes"], dtype=np.float64).reshape(-1, 5)[k]
+    rec.target = {"index": k, "box": box.round(3).tolist(), "score": float(np.asarray(det["scores"]).reshape(-1)[k]), "label": label, "name": name}
+    if ctx.referee is None:
+        return None
+    match = R.match_target(box, obs.truth, ctx.cfg.match_iou)
+    rec.truth = {**match.to_json(), "detection_correct": R.detection_correct(match, name, ctx.cfg.detection_iou)}
+    return match
+
+
+def _execute(ctx: _Ctx, grasp: Any, rec: AttemptRecord) -> tuple[Sequence[Any] | None, bool]:
+    """The pick's motions; returns (states after the lift or None, holding after closing)."""
+    poses = pick_poses(grasp.T_base_grasp, ctx.place_pose, ctx.cfg.pre_grasp_height, ctx.cfg.lift_height)
+    moves, grip = rec.moves, rec.gripper
+    ctx.phase("approach")
+    if not ctx.pick_move(poses.pre_grasp, rec, "pre_grasp"):
+        ctx.retreat(moves)
+        return None, False
+    grip["opened_m"] = float(ctx.gripper.open(min(ctx.gripper.stroke, float(grasp.opening_m))))
+    ctx.phase("descend")
+    if not ctx.pick_move(poses.grasp, rec, "grasp", slow=True) and rec.refused:
+        ctx.retreat(moves)
+        return None, False
+    ctx.phase("close")
+    grip["closed_m"] = float(ctx.gripper.close(ctx.cfg.close_force))
+    holding_close = ctx.holding(grip, "after_close")
+    ctx.phase("lift")
+    ctx.pick_move(poses.lift, rec, "lift", slow=True)
+    lifted = list(ctx.referee.object_states()) if ctx.referee is not None else None
+    if ctx.holding(grip, "after_lift"):
+        ctx.phase("carry")
+        for k, T in enumerate(carry_waypoints(poses.lift, poses.place, ctx.cfg.carry_height)):
+            ctx.pick_move(T, rec, f"carry_{k}")
+        ctx.pick_move(poses.place, rec, "place")
+        ctx.holding(grip, "at_place")
+    ctx.phase("release")
+    ctx.gripper.open()
+    ctx.retreat(moves)
+    return lifted, holding_close
+
+
+def _sensor_outcome(rec: AttemptRecord) -> tuple[str, str]:
+    g = rec.gripper
+    if not g.get("holding_after_close"):
+        return "missed", "the gripper closed on nothing (object sensor)"
+    if not g.get("holding_after_lift"):
+        return "slipped", "held after closing, lost while lifting (object sensor)"
+    if not g.get("holding_at_place"):
+        return "slipped", "dropped on the way to the bin (object sensor)"
+    return "success", "carried to the bin (object sensor; no referee)"
+
+
+def _referee_verdict(ctx: _Ctx, rec: AttemptRecord, obs: _Observation, target: int | None, lifted, holding_close: bool, executed: bool) -> None:
+    ref = ctx.referee
+    assert ref is not None
+    after = list(ref.object_states())
+    verdict = R.judge_attempt(target, obs.before, lifted, after, holding_close)
+    if executed:
+        rec.outcome, rec.cause = verdict.outcome, verdict.cause
+    rec.placed = _bodies_json(verdict.placed, verdict.names)
+    rec.knocked_out = _bodies_json(verdict.knocked_out, verdict.names)
+    rec.held_at_lift = _bodies_json(verdict.held_at_lift, verdict.names)
+    rec.objects_after = R.count_in_workspace(after)
+    touches = {k: sorted(int(b) for b in v) for k, v in ref.touches().items()}
+    by_phase = R.erroneous_touches(touches, target)
+    wrong = sorted({b for bodies in by_phase.values() for b in bodies})
+    rec.touches = touches
+    rec.erroneous_touches = {"count": len(wrong), "objects": _bodies_json(wrong, verdict.names), "by_phase": by_phase}
+
+
+def _step(ctx: _Ctx, index: int, attempt: int) -> AttemptRecord:
+    """One observation and (when something is detected) one attempt; the row without ``stop``."""
+    t_step = time.perf_counter()
+    ctx.motion_s = 0.0
+    rec = AttemptRecord(index=index, attempt=None, outcome="nothing_detected", cause="no top object detected")
+    obs = _observe(ctx, rec.moves)
+    res = obs.result
+    rec.T_base_cam = _pose_json(obs.T_base_cam)
+    rec.detections = res.to_dict()["detections"]
+    rec.n_grasps = len(res.grasps)
+    if ctx.log is not None and ctx.cfg.save_frames:
+        rec.frame = ctx.log.save_frame(index, obs.frame.rgb, obs.frame.depth)
+    if ctx.referee is not None:
+        rec.objects_before = R.count_in_workspace(obs.before)
+    if res.target is None:
+        if ctx.referee is not None and rec.objects_before == 0:
+            rec.outcome, rec.cause = "cleared", "no top object detected and none left in the workspace"
+        elif ctx.referee is not None:
+            rec.cause = f"no top object detected, {rec.objects_before} object(s) left in the workspace"
+        rec.timings_ms = {"capture": round(obs.capture_ms, 3), "perception": _timings_json(res.timings_ms)}
+        return rec
+    rec.attempt = attempt
+    match = _describe_target(ctx, obs, rec)
+    target = match.body if match is not None else None
+    if ctx.referee is not None:
+        ctx.referee.reset_touches()
+    lifted, holding_close, executed = None, False, False
+    if not res.grasps:
+        rec.outcome, rec.cause = "no_grasp", f"no grasp on the target {rec.target['name']}"
+    else:
+        rank = min(ctx.cfg.grasp_rank, len(res.grasps) - 1)
+        grasp = res.grasps[rank]
+        rec.grasp = _grasp_json(grasp, rank)
+        lifted, holding_close = _execute(ctx, grasp, rec)
+        executed = "closed_m" in rec.gripper
+        if not executed:
+            why = f"refused by the safety gate ({rec.refused})" if rec.refused else "the pre-grasp pose could not be reached"
+            rec.outcome, rec.cause = "blocked", why
+        else:
+            rec.outcome, rec.cause = _sensor_outcome(rec)
+    if ctx.referee is not None:
+        _referee_verdict(ctx, rec, obs, target, lifted, holding_close, executed)
+    rec.timings_ms = {
+        "capture": round(obs.capture_ms, 3),
+        "perception": _timings_json(res.timings_ms),
+        "motion": round(ctx.motion_s * 1e3, 3),
+        "step": round((time.perf_counter() - t_step) * 1e3, 3),
+    }
+    return rec
+
+
+def _overlay(ctx: _Ctx, rec: AttemptRecord, obs_rgb: np.ndarray) -> None:
+    from stackgrasp.loop.report import annotate_step
+
+    rec.frame["overlay"] = ctx.log.save_image(f"frames/{rec.index:03d}_overlay.png", annotate_step(obs_rgb, rec))
+
+
+def run_loop(
+    camera: Camera,
+    arm: Arm,
+    gripper: Gripper,
+    perceive: Perception,
+    *,
+    T_hand_eye: np.ndarray,
+    observation_pose: np.ndarray,
+    place_pose: np.ndarray,
+    config: LoopConfig | None = None,
+    referee: R.Referee | None = None,
+    run_dir: str | PathLike[str] | None = None,
+    run_info: Mapping[str, Any] | None = None,
+    n_objects: int | None = None,
+    on_step: Callable[[AttemptRecord], None] | None = None,
+    overwrite: bool = False,
+) -> LoopResult:
+    """Clear a pile (module docstring); every step is logged to ``run_dir`` when given.
+
+    Args:
+        T_hand_eye: ``(4, 4)`` camera pose in the hand frame.
+        observation_pose, place_pose: ``(4, 4)`` ``T_base_hand`` targets.
+        referee: the simulator's truth (the simulated cell); ``None`` on a real cell.
+        run_info: extra entries for ``config.json`` (models, cell, seed ...).
+        n_objects: objects in the pile, for the declutter rate; with a referee, counted at
+            the first capture when not given.
+        on_step: called with each row once it is logged (progress lines).
+        overwrite: replace a run already in ``run_dir``.
+    """
+    cfg = config or LoopConfig()
+    ctx = _Ctx(
+        camera, arm, gripper, perceive, check_rigid(T_hand_eye, "T_hand_eye"), check_rigid(observation_pose, "observation_pose"),
+        check_rigid(place_pose, "place_pose"), cfg, referee, RunLog(run_dir, overwrite) if run_dir is not None else None,
+    )
+    if n_objects is None and referee is not None:
+        n_objects = R.count_in_workspace(referee.object_states())
+    if ctx.log is not None:
+        ctx.log.write_config({"loop": cfg.to_json(), "n_objects": n_objects, "refereed": referee is not None,
+                              "T_hand_eye": _pose_json(ctx.T_hand_eye), **dict(run_info or {})})
+    rows: list[AttemptRecord] = []
+    attempts = failures = 0
+    while True:
+        ctx.last_rgb = None
+        try:
+            rec = _step(ctx, len(rows), attempts)
+        except RobotError as err:
+            rec = AttemptRecord(index=len(rows), attempt=attempts, outcome="robot_error", cause=str(err).splitlines()[0] if str(err) else type(err).__name__)
+            rec.stop = "robot_error"
+        if rec.stop is None:
+            if rec.attempt is None:
+                rec.stop = rec.outcome  # "cleared" or "nothing_detected"
+            else:
+                attempts += 1
+                failures = 0 if rec.outcome == "success" else failures + 1
+                if attempts >= cfg.max_attempts:
+                    rec.stop = "attempt_limit"
+                elif failures >= cfg.max_consecutive_failures:
+                    rec.stop = "failure_limit"
+        if ctx.log is not None:
+            if cfg.save_overlays and ctx.last_rgb is not None and rec.detections:
+                _overlay(ctx, rec, ctx.last_rgb)
+            ctx.log.append(rec)
+        rows.append(rec)
+        if on_step is not None:
+            on_step(rec)
+        if rec.stop is not None:
+            break
+    summary = summarize(rows, n_objects, referee is not None)
+    if ctx.log is not None:
+        ctx.log.write_summary(summary)
+    return LoopResult(rows, summary, str(ctx.log.dir) if ctx.log is not None else None)
+
+
+def run_cell(cell: Any, perceive: Perception, config: LoopConfig | None = None, **kwargs: Any) -> LoopResult:
+    """:func:`run_loop` on a cell object that carries ``camera``, ``arm``, ``gripper``, ``T_hand_eye``,
+    ``observation_pose`` and ``place_pose``; the cell is the referee when it implements the protocol
+    (pass ``referee=None`` explicitly to judge by the gripper sensor only)."""
+    kwargs.setdefault("referee", cell if isinstance(cell, R.Referee) else None)
+    return run_loop(
+        cell.camera, cell.arm, cell.gripper, perceive, T_hand_eye=cell.T_hand_eye, observation_pose=cell.observation_pose,
+        place_pose=cell.place_pose, config=config, **kwargs,
+    )

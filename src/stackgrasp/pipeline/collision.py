@@ -1,0 +1,121 @@
+"""Collision-aware grasp choice: do the fingers land on something? (the paper's stated future work)
+
+Rule. A parallel-jaw grasp puts its two fingers down at both ends of the rectangle along the
+closing direction, just outside the opening. Each **landing zone** is a rectangle in the image:
+along the closing direction from ``opening / 2`` to ``opening / 2 + thickness`` on either side of
+the centre, across it ``finger width`` wide (all converted to pixels at the TCP depth ``Z`` with
+:func:`~stackgrasp.pipeline.frames.metres_per_pixel`; the width is the gripper's
+``finger_width_m`` or, by option, the rectangle's ``h``). The fingertips come down to ``Z``
+(the TCP lies between them). Anything in a zone higher than that is hit on the way down:
+
+    clearance = min(valid depth in the zone) - Z        (metres along the optical axis)
+
+per zone; a grasp's clearance is the smaller of its two zones'. ``clearance < -tolerance`` is a
+**collision**. A zone without a valid reading (holes, outside the image) says nothing: its
+clearance is NaN and it does not count as a collision. Zones are sampled on a grid about one
+pixel apart (the same number of samples per zone for all grasps, so it is one NumPy gather).
+
+Modes (``collision_aware``): ``off`` reports clearance and collision and keeps the order;
+``reject`` drops colliding grasps; ``rank`` moves them after the clear ones, keeping the order
+(by score) within each group.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stackgrasp.pipeline.depth import sample_depth
+from stackgrasp.pipeline.frames import Pinhole, metres_per_pixel
+
+__all__ = ["COLLISION_MODES", "collision_order", "finger_zones", "zone_clearance"]
+
+COLLISION_MODES = ("off", "reject", "rank")
+
+
+def _zone_geometry(
+    rects: np.ndarray, z: np.ndarray, opening_m: np.ndarray, intr: Pinhole, finger_width_m: float,
+    finger_thickness_m: float, width_from: str,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per rectangle: inner half-distance, thickness, width (px); unit along / across vectors."""
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    z = np.asarray(z, dtype=np.float64).reshape(-1)
+    t = np.radians(r[:, 4])
+    mpp_along = metres_per_pixel(r[:, 4], z, intr)
+    mpp_across = metres_per_pixel(r[:, 4] + 90.0, z, intr)
+    half_open = np.asarray(opening_m, dtype=np.float64).reshape(-1) / mpp_along / 2
+    thick = finger_thickness_m / mpp_along
+    if width_from == "rect":
+        width = r[:, 3]
+    elif width_from == "gripper":
+        width = finger_width_m / mpp_across
+    else:
+        raise ValueError(f"zone width must come from 'gripper' or 'rect', got {width_from!r}")
+    d = np.stack([np.cos(t), -np.sin(t)], -1)
+    n = np.stack([-np.sin(t), -np.cos(t)], -1)
+    return half_open, thick, width, d, n
+
+
+def finger_zones(
+    rects: np.ndarray, z: np.ndarray, opening_m: np.ndarray, intr: Pinhole, finger_width_m: float = 0.022,
+    finger_thickness_m: float = 0.008, width_from: str = "gripper",
+) -> np.ndarray:
+    """The two landing zones of each grasp as rotated boxes ``(k, 2, 5)`` in image pixels (for drawing and tests)."""
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    half_open, thick, width, d, _ = _zone_geometry(r, z, opening_m, intr, finger_width_m, finger_thickness_m, width_from)
+    out = np.zeros((len(r), 2, 5))
+    for j, sgn in enumerate((-1.0, 1.0)):
+        out[:, j, :2] = r[:, :2] + sgn * (half_open + thick / 2)[:, None] * d
+        out[:, j, 2] = thick
+        out[:, j, 3] = width
+        out[:, j, 4] = r[:, 4]
+    return out
+
+
+def zone_clearance(
+    depth: np.ndarray, rects: np.ndarray, z: np.ndarray, opening_m: np.ndarray, intr: Pinhole,
+    finger_width_m: float = 0.022, finger_thickness_m: float = 0.008, width_from: str = "gripper",
+) -> np.ndarray:
+    """Clearance ``(k,)`` metres of each grasp's landing zones above the fingertips (module rule; NaN = unknown).
+
+    Args:
+        depth: ``(H, W)`` metres, 0 / NaN = missing.
+        rects: ``(k, 5)`` grasp rectangles in image pixels.
+        z: ``(k,)`` TCP (fingertip) depths in metres.
+        opening_m: ``(k,)`` the opening the gripper will use (metres, already clamped to its stroke).
+        intr: the intrinsics (``fx, fy``).
+    """
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    if len(r) == 0:
+        return np.zeros(0)
+    z = np.asarray(z, dtype=np.float64).reshape(-1)
+    half_open, thick, width, d, n = _zone_geometry(r, z, opening_m, intr, finger_width_m, finger_thickness_m, width_from)
+    fin = np.isfinite(thick) & np.isfinite(width)
+    na = int(np.ceil(np.max(thick[fin], initial=1.0))) + 1
+    nb = int(np.ceil(np.max(width[fin], initial=1.0))) + 1
+    a = np.linspace(0.0, 1.0, max(na, 2))  # from the inner edge outwards
+    b = np.linspace(-0.5, 0.5, max(nb, 2))
+    sides = np.array([-1.0, 1.0])
+    # (k, side, a, b, 2)
+    along = sides[None, :, None, None] * (half_open[:, None, None, None] + a[None, None, :, None] * thick[:, None, None, None])
+    across = b[None, None, None, :] * width[:, None, None, None]
+    pts = (r[:, None, None, None, :2] + along[..., None] * d[:, None, None, None, :]
+           + across[..., None] * n[:, None, None, None, :])
+    vals = sample_depth(depth, pts).reshape(len(r), 2, -1)
+    ok = np.isfinite(vals)
+    zone_min = np.where(ok.any(-1), np.min(np.where(ok, vals, np.inf), -1), np.nan)  # (k, 2)
+    clear = zone_min - z[:, None]
+    both = np.isfinite(clear)
+    return np.where(both.any(1), np.min(np.where(both, clear, np.inf), 1), np.nan)
+
+
+def collision_order(collision: np.ndarray, mode: str) -> np.ndarray:
+    """Indices of the grasps to keep, in order, for ``collision`` ``(k,)`` bool (input best first) and ``mode``."""
+    c = np.asarray(collision, dtype=bool).reshape(-1)
+    idx = np.arange(len(c))
+    if mode == "off":
+        return idx
+    if mode == "reject":
+        return idx[~c]
+    if mode == "rank":
+        return np.concatenate([idx[~c], idx[c]])
+    raise ValueError(f"collision_aware must be one of {', '.join(COLLISION_MODES)}, got {mode!r}")

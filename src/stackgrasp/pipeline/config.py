@@ -1,0 +1,91 @@
+"""Settings of the two-stage pipeline (metres, pixels, degrees)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from stackgrasp.data.crop import DEFAULT_MARGIN, DEFAULT_MIN_SIDE
+from stackgrasp.errors import StackgraspError
+from stackgrasp.pipeline.collision import COLLISION_MODES
+from stackgrasp.pipeline.depth import DEPTH_RULES
+
+__all__ = ["PipelineConfig"]
+
+
+@dataclass
+class PipelineConfig:
+    """How a frame becomes ranked 3D grasps.
+
+    Attributes:
+        depth_rule: ``corners`` (the paper's) | ``centre`` | ``top`` (:mod:`~stackgrasp.pipeline.depth`).
+        collision_aware: ``off`` | ``reject`` | ``rank`` (:mod:`~stackgrasp.pipeline.collision`).
+        stroke_m: the gripper's widest opening (2F-85: 0.085 m); openings are clamped to it.
+        finger_width_m, finger_thickness_m: finger pad size across / along the closing direction.
+        zone_width: landing-zone width from the ``gripper`` (``finger_width_m``) or the ``rect``'s ``h``.
+        collision_tolerance_m: a zone point higher than the fingertips by more than this is a collision.
+        opening_margin_m: added to the rectangle's opening (the simulated labels' ``w`` already
+            holds a 2 cm margin, so 0 by default).
+        grasp_depth_m: ``centre`` / ``top``: how far below the surface the TCP goes.
+        surface_clearance_m: the TCP stops this far above the surface the corners rule finds.
+        depth_window_px: radius ``r`` of the ``(2r+1)^2`` depth windows (fallbacks, ``centre``).
+        crop_margin, crop_min_side: the stage-2 crop (:func:`~stackgrasp.data.crop.crop_matrix`);
+            they must match the crops the grasp model was trained on.
+        target_dilation: a grasp is kept when its centre lies in the target box with ``w`` and
+            ``h`` times this factor.
+        max_grasps: at most this many grasps in the result (best first; 0 = all).
+        detector_conf_threshold: stage-1 score threshold (``None``: the detector's own).
+        stage2_pre_nms_top_k: best stage-2 anchors decoded and passed to its rotated NMS
+            (``None``: the grasp model's own ``pre_nms_top_k``). The top grasp never depends on
+            it; the NMS cost grows with its square (100 candidates cost ~10-20 ms on one CPU thread).
+        rigid_tolerance: tolerance of the ``T_base_cam`` rigidity check.
+    """
+
+    depth_rule: str = "corners"
+    collision_aware: str = "off"
+    stroke_m: float = 0.085
+    finger_width_m: float = 0.022
+    finger_thickness_m: float = 0.008
+    zone_width: str = "gripper"
+    collision_tolerance_m: float = 0.003
+    opening_margin_m: float = 0.0
+    grasp_depth_m: float = 0.02
+    surface_clearance_m: float = 0.005
+    depth_window_px: int = 2
+    crop_margin: float = DEFAULT_MARGIN
+    crop_min_side: float = DEFAULT_MIN_SIDE
+    target_dilation: float = 1.15
+    max_grasps: int = 10
+    detector_conf_threshold: float | None = None
+    stage2_pre_nms_top_k: int | None = None
+    rigid_tolerance: float = 1e-4
+
+    def validate(self) -> PipelineConfig:
+        """Raise a one-line :class:`StackgraspError` on a bad value; returns ``self``."""
+        if self.depth_rule not in DEPTH_RULES:
+            raise StackgraspError(f"depth_rule must be one of {', '.join(DEPTH_RULES)}, got {self.depth_rule!r}")
+        if self.collision_aware not in COLLISION_MODES:
+            raise StackgraspError(f"collision_aware must be one of {', '.join(COLLISION_MODES)}, got {self.collision_aware!r}")
+        if self.zone_width not in ("gripper", "rect"):
+            raise StackgraspError(f"zone_width must be 'gripper' or 'rect', got {self.zone_width!r}")
+        for name in ("stroke_m", "finger_width_m", "finger_thickness_m", "target_dilation", "crop_min_side"):
+            if not getattr(self, name) > 0:
+                raise StackgraspError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("collision_tolerance_m", "opening_margin_m", "grasp_depth_m", "surface_clearance_m", "crop_margin",
+                     "depth_window_px", "max_grasps"):
+            if not getattr(self, name) >= 0:
+                raise StackgraspError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.stage2_pre_nms_top_k is not None and self.stage2_pre_nms_top_k < 1:
+            raise StackgraspError(f"stage2_pre_nms_top_k must be at least 1 (or None), got {self.stage2_pre_nms_top_k}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PipelineConfig:
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise StackgraspError(f"unknown pipeline config keys: {', '.join(unknown)}")
+        return cls(**d).validate()

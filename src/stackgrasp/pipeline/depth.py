@@ -1,0 +1,186 @@
+"""The depth ``Z`` of a grasp: where the TCP (between the fingertips) goes along the optical axis.
+
+``Z`` is a distance along the camera's optical axis (metres), like the depth image's values;
+the pipeline puts the grasp frame's origin, the TCP between the two fingertips, at that depth
+(:mod:`~stackgrasp.pipeline.frames`). For a top-down view a larger ``Z`` is lower in the scene.
+A reading is valid when finite and > 0; pixels are sampled at the nearest integer pixel, and
+samples outside the image are holes. Medians and minima are over valid readings only.
+
+Rules (``depth_rule``), each with its fallbacks in order; ``depth_rule`` of the result says which
+one gave ``Z`` (a grasp with no valid depth at all gets NaN and is dropped by the pipeline):
+
+* ``corners`` (the paper's, section 4.4): the **surface** under the fingers is the mean of the
+  depths at the rectangle's 4 corners (where the fingertips land, beside the object). A corner
+  that is a hole takes the median of the valid depths in the ``(2r+1)^2`` window around it
+  instead (``corners-window`` when any corner needed that, or had no valid depth and was left
+  out); with no corner value at all, the median of the rectangle's interior (``interior``).
+  The TCP stops ``clearance_m`` above that surface: ``Z = surface - clearance_m`` (the paper puts
+  the fingertips on it; a small clearance keeps them from pressing on the table).
+* ``centre``: the object's surface at the grasp centre (median of the valid depths in the
+  ``(2r+1)^2`` window; else the interior median, ``interior``), then ``grasp_depth_m`` deeper:
+  ``Z = centre + grasp_depth_m``, so the pads close below the top rather than at it.
+* ``top``: the object's top inside the rectangle (the smallest valid depth of the rectangle's
+  pixels that lie on the target box, or of the whole rectangle without a box), then
+  ``grasp_depth_m`` deeper: ``Z = top + grasp_depth_m``.
+
+``centre`` and ``top`` never go deeper than the ``corners`` rule's ``Z`` (the surface the
+fingertips would land on, minus the clearance): then the result is ``<rule>-capped``.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from stackgrasp.geometry import rbox_to_corners
+
+__all__ = [
+    "DEPTH_RULES",
+    "DepthEstimate",
+    "corner_surface",
+    "grasp_depths",
+    "points_in_rbox",
+    "rect_samples",
+    "sample_depth",
+    "window_median",
+]
+
+DEPTH_RULES = ("corners", "centre", "top")
+
+
+@dataclass(frozen=True)
+class DepthEstimate:
+    """Per grasp: ``z`` ``(k,)`` TCP depth in metres (NaN = no valid depth), ``rule`` ``(k,)``
+    which rule or fallback gave it (``'none'`` for NaN), ``surface`` ``(k,)`` the corners rule's
+    surface (NaN where it has none)."""
+
+    z: np.ndarray
+    rule: list[str]
+    surface: np.ndarray
+
+
+def sample_depth(depth: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Depths (float64) at the nearest pixels of ``points`` ``(..., 2)`` (x, y); NaN for holes and outside."""
+    pts = np.asarray(points, dtype=np.float64)
+    H, W = depth.shape
+    ix = np.rint(pts[..., 0])
+    iy = np.rint(pts[..., 1])
+    inside = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+    ix = np.where(inside, ix, 0).astype(np.intp)
+    iy = np.where(inside, iy, 0).astype(np.intp)
+    v = depth[iy, ix].astype(np.float64)
+    return np.where(inside & np.isfinite(v) & (v > 0), v, np.nan)
+
+
+def _nan_reduce(fn, values: np.ndarray, axis: int) -> np.ndarray:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices give NaN, which is what we want
+        return fn(values, axis=axis)
+
+
+def window_median(depth: np.ndarray, points: np.ndarray, radius: int) -> np.ndarray:
+    """Median of the valid depths in the ``(2 radius + 1)^2`` window around each of ``points`` ``(..., 2)``."""
+    r = int(radius)
+    off = np.stack(np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)), -1).reshape(-1, 2)
+    pts = np.asarray(points, dtype=np.float64)
+    vals = sample_depth(depth, np.rint(pts)[..., None, :] + off)
+    return _nan_reduce(np.nanmedian, vals, -1)
+
+
+def rect_samples(rects: np.ndarray, step: float = 1.0) -> np.ndarray:
+    """Points ``(k, n, 2)`` on a regular grid over each rectangle ``(k, 5)``, about ``step`` px apart
+    on the largest one (all rectangles get the same number ``n`` of samples, edges included)."""
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    if len(r) == 0:
+        return np.zeros((0, 0, 2))
+    nu = int(np.ceil(r[:, 2].max() / step)) + 1
+    nv = int(np.ceil(r[:, 3].max() / step)) + 1
+    u, v = np.meshgrid(np.linspace(-0.5, 0.5, max(nu, 2)), np.linspace(-0.5, 0.5, max(nv, 2)))
+    t = np.radians(r[:, 4])
+    d = np.stack([np.cos(t), -np.sin(t)], -1)  # along theta (closing direction)
+    n = np.stack([-np.sin(t), -np.cos(t)], -1)  # across it (rbox_to_corners' p1 -> p2)
+    pu = u.reshape(1, -1, 1) * r[:, 2, None, None] * d[:, None, :]
+    pv = v.reshape(1, -1, 1) * r[:, 3, None, None] * n[:, None, :]
+    return r[:, None, :2] + pu + pv
+
+
+def points_in_rbox(points: np.ndarray, box: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """Which ``points`` ``(..., 2)`` lie inside ``box`` ``(5,)`` with its ``w`` and ``h`` times ``scale`` (edges inside)."""
+    cx, cy, w, h, t = (float(v) for v in np.asarray(box, dtype=np.float64).reshape(5))
+    p = np.asarray(points, dtype=np.float64)
+    dx, dy = p[..., 0] - cx, p[..., 1] - cy
+    c, s = np.cos(np.radians(t)), np.sin(np.radians(t))
+    along = dx * c - dy * s  # onto (cos t, -sin t)
+    across = -dx * s - dy * c  # onto (-sin t, -cos t)
+    eps = 1e-9
+    return (np.abs(along) <= w * scale / 2 + eps) & (np.abs(across) <= h * scale / 2 + eps)
+
+
+def _interior_median(depth: np.ndarray, rects: np.ndarray) -> np.ndarray:
+    return _nan_reduce(np.nanmedian, sample_depth(depth, rect_samples(rects)), -1)
+
+
+def corner_surface(depth: np.ndarray, rects: np.ndarray, radius: int = 2) -> tuple[np.ndarray, list[str]]:
+    """The corners rule's surface ``(k,)`` metres and its source per rectangle (module docstring)."""
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    if len(r) == 0:
+        return np.zeros(0), []
+    corners = rbox_to_corners(r)  # (k, 4, 2)
+    exact = sample_depth(depth, corners)
+    per_corner = np.where(np.isfinite(exact), exact, window_median(depth, corners, radius))
+    n_exact = np.isfinite(exact).sum(1)
+    n_any = np.isfinite(per_corner).sum(1)
+    surface = _nan_reduce(np.nanmean, per_corner, 1)
+    rule = ["corners" if e == 4 else "corners-window" for e in n_exact]
+    if np.any(n_any == 0):
+        inner = _interior_median(depth, r)
+        for i in np.flatnonzero(n_any == 0):
+            surface[i] = inner[i]
+            rule[i] = "interior" if np.isfinite(inner[i]) else "none"
+    return surface, rule
+
+
+def grasp_depths(
+    depth: np.ndarray,
+    rects: np.ndarray,
+    rule: str = "corners",
+    target_box: np.ndarray | None = None,
+    radius: int = 2,
+    grasp_depth_m: float = 0.02,
+    clearance_m: float = 0.005,
+) -> DepthEstimate:
+    """TCP depths of rectangles ``(k, 5)`` (image px) in a depth image ``(H, W)`` metres by ``rule``.
+
+    ``target_box`` ``(5,)``: the object box, which limits the ``top`` rule to the object's pixels.
+    """
+    if rule not in DEPTH_RULES:
+        raise ValueError(f"depth rule must be one of {', '.join(DEPTH_RULES)}, got {rule!r}")
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    surface, source = corner_surface(depth, r, radius)
+    cap = surface - clearance_m
+    if rule == "corners":
+        z = cap
+        names = [s if np.isfinite(v) else "none" for s, v in zip(source, z)]
+        return DepthEstimate(z, names, surface)
+    if rule == "centre":
+        ref = window_median(depth, r[:, :2], radius)
+        names = ["centre"] * len(r)
+        missing = ~np.isfinite(ref)
+        if missing.any():
+            inner = _interior_median(depth, r)
+            ref = np.where(missing, inner, ref)
+            names = ["interior" if m else n for m, n in zip(missing, names)]
+    else:
+        pts = rect_samples(r)
+        vals = sample_depth(depth, pts)
+        if target_box is not None:
+            vals = np.where(points_in_rbox(pts, target_box), vals, np.nan)
+        ref = _nan_reduce(np.nanmin, vals, -1) if len(r) else np.zeros(0)
+        names = ["top"] * len(r)
+    z = ref + grasp_depth_m
+    capped = np.isfinite(cap) & (z > cap)
+    z = np.where(capped, cap, z)
+    names = [("none" if not np.isfinite(v) else f"{n}-capped" if c else n) for n, v, c in zip(names, z, capped)]
+    return DepthEstimate(z, names, surface)

@@ -1,0 +1,17 @@
+"""The robot side as the loop sees it (DESIGN.md sections 4 and 8).
+
+* :mod:`~stackgrasp.robot.interfaces` -- the small interfaces: :class:`Camera`, :class:`Arm`,
+  :class:`Gripper` (and :class:`CameraFrame`, :class:`RobotError`).
+* :mod:`~stackgrasp.robot.limits` -- the safety gate: :class:`MotionLimits` and
+  :class:`LimitedArm`, which refuses (:class:`LimitError`) any command outside the limits
+  before it reaches a backend.
+* :mod:`~stackgrasp.robot.motion` -- pose checks, pose interpolation, the trapezoidal profile.
+* :mod:`~stackgrasp.robot.sim` -- the simulated cell (``from stackgrasp.robot.sim import SimCell,
+  SimCellConfig``): arm, gripper, eye-in-hand camera, bin and the referee's ground truth.
+  Not imported here, so ``import stackgrasp.robot`` needs no PyBullet.
+"""
+
+from stackgrasp.robot.interfaces import Arm, Camera, CameraFrame, Gripper, RobotError
+from stackgrasp.robot.limits import LimitedArm, LimitError, MotionLimits
+
+__all__ = ["Arm", "Camera", "CameraFrame", "Gripper", "LimitError", "LimitedArm", "MotionLimits", "RobotError"]

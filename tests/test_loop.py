@@ -1,0 +1,527 @@
+"""The sequential loop on fakes: stops, the pose sequence, referee rules, run folder round trip."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from stackgrasp.errors import StackgraspError
+from stackgrasp.loop import AttemptRecord, LoopConfig, judge_attempt, read_attempts, rescore_run, run_cell, summarize
+from stackgrasp.loop.motion import carry_waypoints, lift_pose, pick_poses, pre_grasp_pose
+from stackgrasp.loop.referee import Referee, detection_correct, erroneous_touches, match_target
+from stackgrasp.loop.report import annotate_step, contact_sheet
+from stackgrasp.pipeline import Grasp3D, PipelineResult
+from stackgrasp.robot.interfaces import Arm, Camera, CameraFrame, Gripper, RobotError
+from stackgrasp.robot.limits import LimitError
+from stackgrasp.simulation.camera import CameraIntrinsics
+
+DOWN = np.diag([1.0, -1.0, -1.0])  # a top-down tool: z (approach) = -z_base, y = -y_base
+CLASSES = ["pen", "tape", "mouse"]
+
+
+def pose(R: np.ndarray, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+OBSERVE = pose(DOWN, [0.0, 0.0, 0.5])
+PLACE = pose(DOWN, [0.4, 0.0, 0.3])
+T_HAND_EYE = pose(np.eye(3), [0.0, 0.05, -0.1])
+
+
+# -- fakes ---------------------------------------------------------------------------------
+@dataclass
+class Obj:
+    body: int
+    name: str
+    category: str
+    rbox: np.ndarray
+    top_layer: bool = True
+    in_workspace: bool = True
+    in_bin: bool = False
+    held: bool = False
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class FakeCell:
+    """A pile whose physics is a script: one behaviour per attempt.
+
+    ``success``: the target is held and placed; ``miss``: closes on nothing; ``slip_lift``:
+    held after closing, lost in the lift; ``slip_carry``: lost on the way to the bin;
+    ``wrong``: the next object comes up instead; ``knock``: closes on nothing and the last
+    object falls off the table; ``no_grasp``: the pipeline finds no grasp on the target;
+    ``block``: the pre-grasp pose is not reached; ``fault``: the arm raises a RobotError.
+    """
+
+    def __init__(self, n: int, script: list[str], grasp_T: np.ndarray | None = None, touches: list[dict] | None = None):
+        self.objs = [Obj(10 + i, f"{CLASSES[i % 3]}_{i}", CLASSES[i % 3], np.array([100.0 + 60 * i, 200.0, 50.0, 20.0, 0.0])) for i in range(n)]
+        self.script, self.scripted_touches = list(script), list(touches or [])
+        self.grasp_T = grasp_T
+        self.attempt = -1
+        self.phase = "none"
+        self.in_hand: Obj | None = None
+        self.after_close: int | None = None
+        self._touches: dict[str, set[int]] = {}
+        self.moves: list[tuple[str, np.ndarray, float]] = []
+        self.hand = OBSERVE.copy()
+        self.T_hand_eye, self.observation_pose, self.place_pose = T_HAND_EYE, OBSERVE, PLACE
+        self.camera, self.arm, self.gripper = _Cam(self), _Arm(self), _Grip(self)
+        self.perceived_T: list[np.ndarray] = []
+
+    def behaviour(self) -> str:
+        return self.script[self.attempt] if 0 <= self.attempt < len(self.script) else "success"
+
+    def remaining(self) -> list[Obj]:
+        return [o for o in self.objs if o.in_workspace and not o.in_bin]
+
+    # referee side
+    def object_states(self):
+        return [SimpleNamespace(**{k: getattr(o, k) for k in ("body", "name", "category", "in_workspace", "in_bin", "held", "position")}) for o in self.objs]
+
+    def frame_truth(self):
+        return [SimpleNamespace(body=o.body, name=o.name, category=o.category, top_layer=o.top_layer, rbox=o.rbox) for o in self.remaining()]
+
+    def reset_touches(self):
+        self._touches = {}
+        if self.attempt < len(self.scripted_touches):  # called after the perception counted the attempt
+            self._touches = {k: set(v) for k, v in self.scripted_touches[self.attempt].items()}
+
+    def set_phase(self, name: str):
+        self.phase = name
+
+    def touches(self):
+        return self._touches
+
+    # the pipeline
+    def __call__(self, rgb, depth, intrinsics, T_base_cam):
+        self.perceived_T.append(T_base_cam)
+        self.attempt += 1
+        objs = self.remaining()
+        det = {"boxes": np.array([o.rbox for o in objs]).reshape(-1, 5), "scores": np.linspace(0.9, 0.5, len(objs)),
+               "labels": np.array([CLASSES.index(o.category) for o in objs], dtype=np.int64)}
+        target = 0 if objs else None
+        grasps = []
+        if objs and self.behaviour() != "no_grasp":
+            T = self.grasp_T if self.grasp_T is not None else pose(DOWN, [0.01 * objs[0].body, 0.0, 0.02])
+            grasps = [Grasp3D(rect_px=objs[0].rbox.copy(), score=0.8, depth_m=0.4, depth_rule="corners", T_cam_grasp=np.linalg.inv(T_base_cam) @ T,
+                              T_base_grasp=T, opening_m=0.05, too_wide=False, clearance_m=float("nan"), collision=False)]
+        return PipelineResult(det, CLASSES, target, grasps, {"stage1": 10.0, "stage2": 5.0, "total": 20.0 + self.attempt})
+
+
+class _Cam(Camera):
+    def __init__(self, cell):
+        self.cell = cell
+
+    @property
+    def intrinsics(self):
+        return CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0)
+
+    def capture(self):
+        return CameraFrame(np.full((48, 64, 3), 120, np.uint8), np.full((48, 64), 0.5, np.float32), self.intrinsics)
+
+
+class _Arm(Arm):
+    def __init__(self, cell):
+        self.cell = cell
+
+    def pose(self):
+        return self.cell.hand.copy()
+
+    def move_to(self, T, speed, acceleration):
+        c = self.cell
+        if c.behaviour() == "fault" and c.phase == "approach":
+            raise RobotError("protective stop")
+        if c.behaviour() == "refuse" and c.phase == "approach":
+            raise LimitError("workspace", "TCP z = -0.0100 m is outside [0.000, 0.750] m")
+        c.moves.append((c.phase, np.array(T), speed))
+        phase = c.phase
+        if c.after_close is not None:  # without a referee no phase is named: the two moves after closing
+            phase = c.phase if c.phase != "none" else ("lift", "carry", "retreat")[min(c.after_close, 2)]
+            c.after_close += 1
+        if phase == "approach" and c.behaviour() == "block":
+            return False
+        c.hand = np.array(T)
+        if phase == "lift" and c.in_hand is not None:
+            if c.behaviour() == "slip_lift":
+                c.in_hand = None
+            else:
+                c.in_hand.held = True
+        if phase == "carry" and c.behaviour() == "slip_carry" and c.in_hand is not None:
+            c.in_hand.held, c.in_hand = False, None
+        return True
+
+
+class _Grip(Gripper):
+    def __init__(self, cell):
+        self.cell, self.w = cell, 0.085
+
+    @property
+    def stroke(self):
+        return 0.085
+
+    def open(self, width=None):
+        c = self.cell
+        if c.in_hand is not None and np.allclose(c.hand, PLACE):
+            c.in_hand.in_bin, c.in_hand.in_workspace, c.in_hand.held = True, False, False
+        elif c.in_hand is not None:
+            c.in_hand.held = False
+        c.in_hand, c.after_close = None, None
+        self.w = 0.085 if width is None else width
+        return self.w
+
+    def close(self, force=None):
+        c, objs = self.cell, self.cell.remaining()
+        c.after_close = 0
+        b = c.behaviour()
+        if b in ("success", "slip_lift", "slip_carry", "creep"):
+            c.in_hand = objs[0]
+        elif b == "wrong":
+            c.in_hand = objs[1]
+        elif b == "knock":
+            objs[-1].in_workspace = False
+        self.w = 0.03 if c.in_hand is not None else 0.0
+        return self.w
+
+    def width(self):  # closed jaws stop on the object in hand, or shut
+        return (0.03 if self.cell.in_hand is not None else 0.0) if self.cell.after_close is not None else self.w
+
+    def holding(self):  # 'creep': the object bit drops while the object is still in the jaws
+        return self.cell.in_hand is not None and self.cell.behaviour() != "creep"
+
+
+def run(cell, tmp_path=None, referee="cell", **cfg):
+    kw = {} if referee == "cell" else {"referee": referee}
+    return run_cell(cell, cell, LoopConfig(**cfg), run_dir=tmp_path, **kw)
+
+
+# -- stops ---------------------------------------------------------------------------------
+def test_fake_cell_is_a_referee():
+    assert isinstance(FakeCell(1, []), Referee)
+
+
+def test_clears_a_pile_and_stops_when_nothing_is_detected(tmp_path):
+    res = run(FakeCell(3, ["success"] * 3), tmp_path)
+    assert [r.outcome for r in res.rows] == ["success", "success", "success", "cleared"]
+    assert [r.attempt for r in res.rows] == [0, 1, 2, None]
+    assert res.stop_reason == "cleared"
+    s = res.summary
+    assert (s["attempts"], s["successes"], s["placed"], s["n_objects"]) == (3, 3, 3, 3)
+    assert s["declutter_rate"] == 1.0 and s["grasp_success_per_attempt"] == 1.0
+    assert s["hgsr"] is True and s["detection_success"] is True
+    assert s["perception_ms"] == 21.5  # median of 20, 21, 22, 23
+
+
+def test_nothing_detected_with_objects_left_is_not_cleared():
+    cell = FakeCell(0, [])
+    res = run(cell)
+    assert res.rows[0].outcome == "cleared"
+    cell = FakeCell(2, [])
+    blind = PipelineResult({"boxes": np.zeros((0, 5)), "scores": np.zeros(0), "labels": np.zeros(0, int)}, CLASSES, None, [], {"total": 5.0})
+    res = run_cell(cell, lambda *a: blind, LoopConfig())
+    assert len(res.rows) == 1 and res.rows[0].outcome == "nothing_detected" and res.rows[0].attempt is None
+    assert "2 object(s) left" in res.rows[0].cause
+    s = res.summary
+    assert s["attempts"] == 0 and s["declutter_rate"] == 0.0 and s["grasp_success_per_attempt"] is None
+    assert s["detection_success"] is False and s["hgsr"] is False and s["stop_reason"] == "nothing_detected"
+
+
+def test_attempt_limit():
+    res = run(FakeCell(3, ["success"] * 3), max_attempts=2)
+    assert [r.outcome for r in res.rows] == ["success", "success"]
+    assert res.stop_reason == "attempt_limit" and res.summary["declutter_rate"] == pytest.approx(2 / 3)
+
+
+def test_consecutive_failure_limit_resets_on_success():
+    res = run(FakeCell(3, ["miss", "success", "miss", "no_grasp"]), max_consecutive_failures=2)
+    assert [r.outcome for r in res.rows] == ["missed", "success", "missed", "no_grasp"]
+    assert res.stop_reason == "failure_limit"
+    assert res.summary["grasp_success_per_attempt"] == 0.25
+    assert res.summary["hgsr"] is False and res.summary["detection_success"] is True
+
+
+def test_robot_error_stops_the_loop():
+    res = run(FakeCell(2, ["success", "fault"]))
+    assert [r.outcome for r in res.rows] == ["success", "robot_error"]
+    assert res.rows[-1].cause == "protective stop" and res.stop_reason == "robot_error"
+
+
+# -- the pose sequence -----------------------------------------------------------------------
+def test_pose_sequence_sent_to_the_arm_by_hand():
+    # a tilted approach: the tool's z axis is (0, 0.5, -sqrt(3)/2) (rotated 30 degrees about x from straight down)
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    R = DOWN @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    np.testing.assert_allclose(R[:, 2], [0.0, 0.5, -0.8660254], atol=1e-7)
+    T = pose(R, [0.1, 0.2, 0.05])
+    cell = FakeCell(1, ["success"], grasp_T=T)
+    run(cell, pre_grasp_height=0.1, lift_height=0.15, carry_height=0.35, speed=0.3, acceleration=1.0, approach_speed=0.05, approach_acceleration=0.2)
+    phases = [m[0] for m in cell.moves]
+    assert phases == ["observe", "approach", "descend", "lift", "carry", "carry", "carry", "retreat", "retreat", "observe"]
+    pos = [m[1][:3, 3] for m in cell.moves]
+    np.testing.assert_allclose(pos[0], OBSERVE[:3, 3])
+    np.testing.assert_allclose(pos[1], [0.1, 0.2 - 0.05, 0.05 + 0.0866025], atol=1e-6)  # pre-grasp: t - 0.1 * a
+    np.testing.assert_allclose(pos[2], [0.1, 0.2, 0.05])  # the grasp
+    np.testing.assert_allclose(pos[3], [0.1, 0.2, 0.2])  # lift: straight up in the base frame
+    np.testing.assert_allclose(pos[4], [0.1, 0.2, 0.35])  # up to the carry height
+    np.testing.assert_allclose(pos[5], [0.4, 0.0, 0.35])  # across, above the place pose
+    np.testing.assert_allclose(pos[6], PLACE[:3, 3])  # down to the place pose
+    np.testing.assert_allclose(pos[7], PLACE[:3, 3] + [0, 0, 0.15])  # retreat: straight up
+    np.testing.assert_allclose(pos[8], OBSERVE[:3, 3])
+    for k in (1, 2, 3, 4):
+        np.testing.assert_allclose(cell.moves[k][1][:3, :3], R)  # the grasp orientation until the transfer
+    for k in (5, 6):
+        np.testing.assert_allclose(cell.moves[k][1][:3, :3], PLACE[:3, :3])
+    speeds = [m[2] for m in cell.moves]
+    assert speeds[2] == speeds[3] == 0.05 and speeds[1] == speeds[4] == 0.3  # descent and lift slow
+    # the perception got T_base_cam = arm.pose() @ T_hand_eye at the observation pose
+    np.testing.assert_allclose(cell.perceived_T[0][:3, 3], [0.0, -0.05, 0.6])
+
+
+def test_loop_config_for_cell_takes_the_motion_settings():
+    motion = SimpleNamespace(speed=0.4, acceleration=1.2, approach_speed=0.07, approach_acceleration=0.3,
+                             pre_grasp_height=0.09, lift_height=0.11, carry_height=0.3, release_wait=0.6)
+    cfg = LoopConfig.for_cell(motion, max_attempts=5)
+    assert (cfg.speed, cfg.approach_speed, cfg.pre_grasp_height, cfg.carry_height, cfg.max_attempts) == (0.4, 0.07, 0.09, 0.3, 5)
+
+
+def test_motion_helpers():
+    T = pose(DOWN, [0.1, 0.2, 0.05])
+    np.testing.assert_allclose(pre_grasp_pose(T, 0.1)[:3, 3], [0.1, 0.2, 0.15])
+    np.testing.assert_allclose(lift_pose(T, 0.2)[:3, 3], [0.1, 0.2, 0.25])
+    p = pick_poses(T, PLACE, 0.1, 0.2)
+    np.testing.assert_allclose(p.place, PLACE)
+    assert carry_waypoints(p.lift, PLACE, 0.2) == []  # lift at 0.25, place at 0.3: already high enough
+    (up,) = carry_waypoints(p.lift, PLACE, 0.28)
+    np.testing.assert_allclose(up[:3, 3], [0.1, 0.2, 0.28])
+    with pytest.raises(StackgraspError, match="T_base_grasp"):
+        pick_poses(np.diag([2.0, 1, 1, 1]), PLACE, 0.1, 0.1)
+
+
+def test_blocked_pre_grasp_does_not_close():
+    cell = FakeCell(1, ["block", "success"])
+    res = run(cell)
+    assert res.rows[0].outcome == "blocked" and "closed_m" not in res.rows[0].gripper
+    assert res.rows[0].moves["pre_grasp"] is False
+    assert res.rows[1].outcome == "success"
+
+
+def test_pose_refused_by_the_safety_gate_is_a_blocked_attempt():
+    res = run(FakeCell(1, ["refuse", "success"]))
+    assert res.rows[0].outcome == "blocked" and "workspace limit" in res.rows[0].cause and "pre_grasp" in res.rows[0].refused
+    assert res.rows[1].outcome == "success" and res.stop_reason == "cleared"
+
+
+def test_jaws_stopped_open_count_as_holding_when_the_object_bit_drops():
+    row = run(FakeCell(1, ["creep"]), max_attempts=1).rows[0]
+    g = row.gripper
+    assert g["sensor_after_lift"] is False and g["width_after_lift_m"] == 0.03 and g["holding_after_lift"] is True
+    assert row.outcome == "success" and row.moves["place"] is True
+    row = run(FakeCell(1, ["creep"]), max_attempts=1, held_width=0.05).rows[0]  # jaws narrower than the threshold
+    assert row.outcome == "slipped" and "place" not in row.moves
+
+
+def test_no_grasp_moves_nothing_but_the_observation():
+    cell = FakeCell(1, ["no_grasp", "success"])
+    res = run(cell)
+    assert res.rows[0].outcome == "no_grasp" and res.rows[0].grasp is None
+    assert [m[0] for m in cell.moves][:2] == ["observe", "observe"]
+
+
+# -- outcomes ------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "behaviour, outcome",
+    [("success", "success"), ("miss", "missed"), ("slip_lift", "slipped"), ("slip_carry", "slipped"),
+     ("wrong", "wrong_object"), ("knock", "knocked_out")],
+)
+def test_outcomes_with_referee_and_with_the_gripper_sensor_only(behaviour, outcome):
+    res = run(FakeCell(3, [behaviour], touches=[]), max_attempts=1)
+    assert res.rows[0].outcome == outcome
+    sensor = run(FakeCell(3, [behaviour]), referee=None, max_attempts=1).rows[0]
+    expected = {"success": "success", "miss": "missed", "slip_lift": "slipped", "slip_carry": "slipped",
+                "wrong": "success", "knock": "missed"}[behaviour]  # the sensor cannot tell wrong objects or knocks
+    assert sensor.outcome == expected and sensor.erroneous_touches is None and sensor.truth is None
+
+
+def state(body, in_ws=True, in_bin=False, held=False):
+    return SimpleNamespace(body=body, name=f"o{body}", category="pen", in_workspace=in_ws, in_bin=in_bin, held=held)
+
+
+def test_judge_attempt_rules_on_hand_made_states():
+    before = [state(1), state(2), state(3, in_ws=False, in_bin=True)]  # 3 was placed earlier
+    # success, and the neighbour 2 knocked off the table
+    j = judge_attempt(1, before, [state(1, held=True), state(2)], [state(1, False, True), state(2, False), state(3, False, True)], True)
+    assert (j.outcome, j.placed, j.knocked_out, j.held_at_lift) == ("success", [1], [2], [1])
+    assert "knocked out o2" in j.cause
+    # another object came up
+    j = judge_attempt(1, before, [state(1), state(2, held=True)], [state(1), state(2), state(3, False, True)], True)
+    assert j.outcome == "wrong_object" and "o2" in j.cause
+    # the other object was placed (not seen held at the lift)
+    j = judge_attempt(1, before, [state(1), state(2)], [state(1), state(2, False, True), state(3, False, True)], False)
+    assert j.outcome == "wrong_object" and j.placed == [2]
+    # target held after lift, not in the bin
+    j = judge_attempt(1, before, [state(1, held=True), state(2)], [state(1), state(2), state(3, False, True)], True)
+    assert j.outcome == "slipped" and "dropped" in j.cause
+    # sensor says held after closing, nothing held after lift
+    j = judge_attempt(1, before, [state(1), state(2)], before, True)
+    assert j.outcome == "slipped" and "lifting" in j.cause
+    # nothing held, a neighbour left the workspace
+    j = judge_attempt(1, before, [state(1), state(2)], [state(1), state(2, False), state(3, False, True)], False)
+    assert j.outcome == "knocked_out" and j.knocked_out == [2]
+    # nothing at all
+    j = judge_attempt(1, before, [state(1), state(2)], before, False)
+    assert j.outcome == "missed" and j.placed == [] and j.knocked_out == []
+    # unknown target: whatever came up is the wrong object
+    j = judge_attempt(None, before, [state(1, held=True), state(2)], [state(1, False, True), state(2)], True)
+    assert j.outcome == "wrong_object"
+
+
+def test_erroneous_touches_rule():
+    t = {"observe": {1}, "approach": {2}, "descend": {1, 3}, "close": {1, 4}, "lift": {5}}
+    assert erroneous_touches(t, target=1) == {"approach": [2], "descend": [1, 3], "close": [4]}
+    assert erroneous_touches(t, target=None) == {"approach": [2], "descend": [1, 3], "close": [1, 4]}
+    assert erroneous_touches({}, 1) == {"approach": [], "descend": [], "close": []}
+
+
+def test_touch_counts_in_the_rows():
+    # attempt 0 (target body 10): touches 11 on approach, the target while descending and closing: 2 objects
+    cell = FakeCell(2, ["success", "success"], touches=[{"approach": {11}, "descend": {10}, "close": {10}}, {"close": {11}}])
+    res = run(cell)
+    a, b = res.rows[0], res.rows[1]
+    assert a.erroneous_touches["count"] == 2 and a.erroneous_touches["by_phase"] == {"approach": [11], "descend": [10], "close": []}
+    assert [o["name"] for o in a.erroneous_touches["objects"]] == ["pen_0", "tape_1"]
+    assert b.erroneous_touches["count"] == 0  # the target itself while closing
+    assert res.summary["erroneous_touches"] == 2 and res.summary["erroneous_touches_per_attempt"] == 1.0
+
+
+def test_match_target_and_detection_correct():
+    truth = [SimpleNamespace(body=1, name="a", category="pen", top_layer=True, rbox=np.array([50.0, 50, 10, 10, 0])),
+             SimpleNamespace(body=2, name="b", category="tape", top_layer=False, rbox=np.array([100.0, 50, 10, 10, 0])),
+             SimpleNamespace(body=3, name="c", category="pen", top_layer=True, rbox=None)]
+    m = match_target(np.array([55.0, 50, 10, 10, 0]), truth)  # overlap 5x10 = 50, union 150
+    assert m.body == 1 and m.iou == pytest.approx(1 / 3)
+    assert not detection_correct(m, "pen")  # IoU 1/3 <= 0.5
+    m = match_target(np.array([51.0, 50, 10, 10, 0]), truth)  # 90 / 110
+    assert m.iou == pytest.approx(90 / 110) and detection_correct(m, "pen") and not detection_correct(m, "tape")
+    m = match_target(np.array([100.0, 50, 10, 10, 0]), truth)
+    assert m.body == 2 and not detection_correct(m, "tape")  # occluded
+    assert match_target(np.array([300.0, 50, 10, 10, 0]), truth).body is None
+    assert match_target(np.array([300.0, 50, 10, 10, 0]), []).iou == 0.0
+
+
+def test_wrong_class_or_occluded_first_target_is_a_failed_detection():
+    cell = FakeCell(2, ["success", "success"])
+    cell.objs[0].top_layer = False
+    res = run(cell)
+    assert res.rows[0].truth["detection_correct"] is False and res.rows[0].outcome == "success"
+    assert res.summary["detection_success"] is False and res.summary["hgsr"] is False
+
+
+# -- run folder --------------------------------------------------------------------------
+def test_run_folder_round_trip_and_rescore(tmp_path):
+    cell = FakeCell(3, ["miss", "success", "wrong", "success"], touches=[{"descend": {10}}, {}, {"close": {10}}])
+    res = run(cell, tmp_path / "run", save_overlays=True)
+    folder = tmp_path / "run"
+    cfg = json.loads((folder / "config.json").read_text())
+    assert cfg["n_objects"] == 3 and cfg["refereed"] is True and cfg["loop"]["max_attempts"] == 20
+    rows = read_attempts(folder)
+    assert [r.to_json() for r in rows] == [json.loads(json.dumps(r.to_json())) for r in res.rows]
+    assert rescore_run(folder) == res.summary == json.loads((folder / "summary.json").read_text())
+    r0 = rows[0]
+    assert (folder / r0.frame["rgb"]).is_file() and (folder / r0.frame["overlay"]).is_file()
+    from stackgrasp.data.formats import read_depth_png
+
+    np.testing.assert_allclose(read_depth_png(folder / r0.frame["depth"]), 0.5)
+    assert len(r0.grasp["T_base_grasp"]) == 4 and r0.grasp["opening_m"] == 0.05 and r0.grasp["depth_rule"] == "corners"
+    assert r0.target["name"] == "pen" and r0.detections["classes"] == ["pen", "tape", "mouse"]
+    # wrong object (attempt 2) placed the mouse instead of the tape: placed counts it
+    assert [r.outcome for r in rows] == ["missed", "success", "wrong_object", "success", "cleared"]
+    assert res.summary["placed"] == 3 and res.summary["successes"] == 2
+    assert res.summary["outcomes"] == {"cleared": 1, "missed": 1, "success": 2, "wrong_object": 1}
+
+
+def test_killed_run_is_rescored_from_its_rows(tmp_path):
+    folder = tmp_path / "run"
+    run(FakeCell(3, ["success"] * 3), folder)
+    lines = (folder / "attempts.jsonl").read_text().splitlines()
+    (folder / "attempts.jsonl").write_text("\n".join(lines[:2]) + "\n" + lines[2][:40])  # killed while writing row 2
+    (folder / "summary.json").unlink()
+    s = rescore_run(folder)
+    assert s["attempts"] == 2 and s["placed"] == 2 and s["stop_reason"] == "interrupted"
+    assert s["declutter_rate"] == pytest.approx(2 / 3)
+    (folder / "attempts.jsonl").write_text("{bad\n" + lines[1] + "\n")
+    with pytest.raises(StackgraspError, match="line 1"):
+        rescore_run(folder)
+
+
+def test_run_folder_is_not_silently_reused(tmp_path):
+    run(FakeCell(1, []), tmp_path)
+    with pytest.raises(StackgraspError, match="already holds a run"):
+        run(FakeCell(1, []), tmp_path)
+    cell = FakeCell(2, ["success"] * 2)
+    assert run_cell(cell, cell, run_dir=tmp_path, overwrite=True).summary["placed"] == 2
+    assert rescore_run(tmp_path)["placed"] == 2
+
+
+def test_summarize_by_hand():
+    rows = [AttemptRecord(0, 0, "success", "", truth={"detection_correct": True}, placed=[{"body": 1}, {"body": 2}],
+                          erroneous_touches={"count": 3}, timings_ms={"perception": {"total": 10.0}}),
+            AttemptRecord(1, 1, "missed", "", erroneous_touches={"count": 1}, timings_ms={"perception": {"total": 30.0}}),
+            AttemptRecord(2, None, "nothing_detected", "", stop="nothing_detected", timings_ms={"perception": {"total": 20.0}})]
+    s = summarize(rows, 4, refereed=True)
+    assert (s["attempts"], s["successes"], s["placed"], s["erroneous_touches"]) == (2, 1, 2, 4)
+    assert s["declutter_rate"] == 0.5 and s["grasp_success_per_attempt"] == 0.5 and s["erroneous_touches_per_attempt"] == 2.0
+    assert s["hgsr"] is True and s["perception_ms"] == 20.0 and s["stop_reason"] == "nothing_detected"
+    s = summarize(rows, None, refereed=False)
+    assert s["placed"] == 1 and s["declutter_rate"] is None and s["hgsr"] is None and s["erroneous_touches_per_attempt"] is None
+
+
+def test_loop_config_validation():
+    with pytest.raises(StackgraspError, match="max_attempts"):
+        LoopConfig(max_attempts=0)
+    with pytest.raises(StackgraspError, match="lift_height"):
+        LoopConfig(lift_height=0)
+
+
+def test_annotate_and_contact_sheet():
+    rec = AttemptRecord(3, 2, "success", "", detections={"boxes": [[30.0, 20, 20, 8, 10]], "scores": [0.9], "labels": [0], "classes": ["pen"]},
+                        target={"name": "pen", "score": 0.9}, grasp={"rect_px": [30.0, 20, 12, 6, 100], "score": 0.7})
+    img = annotate_step(np.zeros((48, 64, 3), np.uint8), rec)
+    assert img.shape == (48 + 18, 64, 3) and img[18:].any()
+    sheet = contact_sheet([img] * 5, cols=2, tile_width=32, gap=2)
+    th = round(66 * 32 / 64)
+    assert sheet.shape == (3 * th + 4 * 2, 2 * 32 + 3 * 2, 3)
+    assert (sheet[-2:, :] == 255).all()  # bottom gap
+
+
+# -- the real thing --------------------------------------------------------------------------
+def test_smoke_real_loop_on_a_two_object_pile(tmp_path):
+    """The learned pipeline on the simulated cell: the rows are consistent with the cell's truth."""
+    pytest.importorskip("pybullet")
+    from stackgrasp.loop.demo import resolve_models
+    from stackgrasp.loop.referee import OUTCOMES
+    from stackgrasp.pipeline import load_pipeline
+    from stackgrasp.robot.sim import SimCell
+
+    try:
+        det, grasp, _ = resolve_models(None, None)
+    except StackgraspError as err:
+        pytest.skip(f"models: {err}")
+    pipe = load_pipeline(det, grasp)
+    with SimCell.from_pile(2, 0) as cell:
+        cfg = LoopConfig.for_cell(cell.config.motion, max_attempts=3)
+        res = run_cell(cell, pipe, cfg, run_dir=tmp_path)
+        in_bin = sum(s.in_bin for s in cell.object_states())
+        np.testing.assert_allclose(np.array(res.rows[0].T_base_cam), cell.observation_pose @ cell.T_hand_eye, atol=2e-3)
+    assert res.rows and all(r.outcome in OUTCOMES for r in res.rows)
+    assert res.summary["placed"] == in_bin and res.summary["n_objects"] == 2
+    assert rescore_run(tmp_path) == res.summary
+    for r in res.rows:
+        if r.attempt is not None and r.grasp is not None:
+            assert r.truth["body"] is not None  # the target box lies on a labelled object
+            gone = {o["body"] for o in r.placed} | {o["body"] for o in r.knocked_out}
+            assert r.objects_before - r.objects_after == len(gone)
+            assert set(r.erroneous_touches["by_phase"]) == {"approach", "descend", "close"}

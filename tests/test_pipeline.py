@@ -1,0 +1,352 @@
+"""The two-stage pipeline: depth rules, frames, collision zones, the target filter, the whole call.
+
+Scenes here are synthetic depth images with numbers chosen so every expected value is worked
+out by hand; stage 2 is a stub that returns fixed rectangles in crop pixels (the models' own
+behaviour is tested with the models; the end-to-end run with the committed models is in
+test_cli_predict_scene.py).
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from stackgrasp.data.crop import crop_matrix, crop_object
+from stackgrasp.data.transforms import transform_grasps
+from stackgrasp.errors import StackgraspError
+from stackgrasp.models.grasp.detector import GraspModelConfig
+from stackgrasp.pipeline import GraspPipeline, PipelineConfig, check_rigid
+from stackgrasp.pipeline.collision import collision_order, finger_zones, zone_clearance
+from stackgrasp.pipeline.depth import grasp_depths, points_in_rbox
+from stackgrasp.pipeline.frames import grasp_poses, metres_per_pixel
+from stackgrasp.simulation.camera import CameraIntrinsics
+
+RECT = np.array([[50.0, 50.0, 20.0, 10.0, 0.0]])  # corners (40,55) (60,55) (60,45) (40,45)
+CORNERS = [(55, 40), (55, 60), (45, 60), (45, 40)]  # (row, col)
+T_TOP_DOWN = np.array([[1.0, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 0.6], [0, 0, 0, 1]])  # camera 0.6 m above, looking down
+
+
+def _table(value: float = 0.6, size: int = 100) -> np.ndarray:
+    return np.full((size, size), value, np.float32)
+
+
+# --------------------------------------------------------------------------------------
+# depth rules
+
+
+def test_corners_rule_is_the_mean_of_the_four_corners_minus_the_clearance():
+    d = _table()
+    for (r, c), v in zip(CORNERS, (0.61, 0.62, 0.63, 0.64)):
+        d[r, c] = v
+    est = grasp_depths(d, RECT, "corners", clearance_m=0.005)
+    assert est.rule == ["corners"]
+    assert est.surface[0] == pytest.approx(0.625)
+    assert est.z[0] == pytest.approx(0.620)
+
+
+@pytest.mark.parametrize("hole", [0.0, np.nan])
+def test_a_corner_hole_takes_the_median_of_its_window(hole):
+    d = _table()
+    for (r, c), v in zip(CORNERS, (0.61, 0.62, 0.63, 0.64)):
+        d[r, c] = v
+    d[55, 40] = hole  # its 5x5 window holds 24 readings of 0.6
+    est = grasp_depths(d, RECT, "corners", radius=2, clearance_m=0.0)
+    assert est.rule == ["corners-window"]
+    assert est.z[0] == pytest.approx((0.6 + 0.62 + 0.63 + 0.64) / 4)
+
+
+def test_fallback_order_corners_then_windows_then_interior_then_dropped():
+    d = np.zeros((100, 100), np.float32)
+    d[48:53, 48:53] = 0.58  # only the middle of the rectangle has depth: every corner window is a hole
+    est = grasp_depths(d, RECT, "corners", radius=2, clearance_m=0.005)
+    assert est.rule == ["interior"] and est.z[0] == pytest.approx(0.575)
+    d[...] = np.nan
+    est = grasp_depths(d, RECT, "corners")
+    assert est.rule == ["none"] and np.isnan(est.z[0])
+    # one corner left with a reading, the others' windows empty: the mean of what is there
+    d[55, 40] = 0.61
+    est = grasp_depths(d, RECT, "corners", clearance_m=0.0)
+    assert est.rule == ["corners-window"] and est.z[0] == pytest.approx(0.61)
+
+
+def test_centre_rule_window_median_plus_grasp_depth_capped_at_the_corners():
+    d = _table()
+    d[48:53, 48:53] = 0.55
+    est = grasp_depths(d, RECT, "centre", radius=2, grasp_depth_m=0.02, clearance_m=0.005)
+    assert est.rule == ["centre"] and est.z[0] == pytest.approx(0.57)
+    est = grasp_depths(d, RECT, "centre", radius=2, grasp_depth_m=0.1, clearance_m=0.005)
+    assert est.rule == ["centre-capped"] and est.z[0] == pytest.approx(0.595)  # never below the surface - clearance
+    d[48:53, 48:53] = 0.0  # a hole at the centre: the interior median (0.6), then capped
+    est = grasp_depths(d, RECT, "centre", radius=2, grasp_depth_m=0.02, clearance_m=0.005)
+    assert est.rule == ["interior-capped"] and est.z[0] == pytest.approx(0.595)
+
+
+def test_top_rule_uses_the_highest_point_on_the_target_inside_the_rectangle():
+    d = _table()
+    d[46:55, 46:55] = 0.57
+    d[50, 52] = 0.56  # the object's top
+    d[50, 42] = 0.50  # higher, inside the rectangle but off the target box
+    target = np.array([50.0, 50.0, 10.0, 10.0, 0.0])
+    est = grasp_depths(d, RECT, "top", target, grasp_depth_m=0.02, clearance_m=0.005)
+    assert est.rule == ["top"] and est.z[0] == pytest.approx(0.58)
+    est = grasp_depths(d, RECT, "top", None, grasp_depth_m=0.02)
+    assert est.z[0] == pytest.approx(0.52)
+    est = grasp_depths(d, RECT, "top", target, grasp_depth_m=0.05, clearance_m=0.005)
+    assert est.rule == ["top-capped"] and est.z[0] == pytest.approx(0.595)
+    with pytest.raises(ValueError, match="depth rule"):
+        grasp_depths(d, RECT, "middle")
+
+
+def test_points_in_a_dilated_rotated_box():
+    box = np.array([50.0, 50.0, 40.0, 10.0, 30.0])
+    along = np.array([math.cos(math.radians(30)), -math.sin(math.radians(30))])
+    across = np.array([-along[1], along[0]])
+    pts = np.array([[50, 50], 50 + 19 * along, 50 + 21 * along, 50 + 4.9 * across, 50 + 5.2 * across])
+    assert points_in_rbox(pts, box).tolist() == [True, True, False, True, False]
+    assert points_in_rbox(pts, box, 1.1).tolist() == [True, True, True, True, True]
+
+
+# --------------------------------------------------------------------------------------
+# frames
+
+
+INTR = CameraIntrinsics(200, 160, 500.0, 400.0, 100.0, 80.0)
+
+
+def test_back_projection_and_axes_by_hand():
+    T = grasp_poses(np.array([[150.0, 40.0, 20.0, 10.0, 0.0], [150.0, 40.0, 20.0, 10.0, 90.0]]), np.array([0.5, 0.5]), INTR)
+    np.testing.assert_allclose(T[0, :3, 3], [50 / 500 * 0.5, -40 / 400 * 0.5, 0.5])
+    # theta 0: closing along image +x = camera +x; approach z = optical axis; x = y cross z
+    np.testing.assert_allclose(T[0, :3, :3], [[0, 1, 0], [-1, 0, 0], [0, 0, 1]], atol=1e-12)
+    # theta 90: closing towards image -y (up on screen) = camera -y; x = (0,-1,0) x (0,0,1) = (-1,0,0)
+    np.testing.assert_allclose(T[1, :3, :3], [[-1, 0, 0], [0, -1, 0], [0, 0, 1]], atol=1e-12)
+    # fx != fy: theta 45 is the image direction (1, -1), i.e. (1/fx, -1/fy) in the camera frame
+    T45 = grasp_poses(np.array([[100.0, 80.0, 20.0, 10.0, 45.0]]), np.array([1.0]), INTR)
+    np.testing.assert_allclose(T45[0, :3, 1], np.array([1 / 500, -1 / 400, 0]) / math.hypot(1 / 500, 1 / 400))
+    for M in (*T, *T45):
+        check_rigid(M, "grasp")
+
+
+def test_lengths_in_metres_use_fx_along_x_and_fy_along_y():
+    assert metres_per_pixel(0.0, 0.5, INTR) * 100 == pytest.approx(0.1)  # 100 px at 0.5 m with fx 500
+    assert metres_per_pixel(90.0, 0.5, INTR) * 100 == pytest.approx(0.125)  # fy 400
+    assert metres_per_pixel(45.0, 1.0, INTR) == pytest.approx(math.hypot(math.cos(math.pi / 4) / 500, math.sin(math.pi / 4) / 400))
+
+
+def test_chain_to_the_base_frame():
+    T_cam = grasp_poses(np.array([[100.0, 80.0, 20.0, 10.0, 0.0]]), np.array([0.55]), INTR)[0]
+    T_base_hand = np.eye(4)
+    T_base_hand[:3, 3] = [0.3, -0.1, 0.7]
+    T_hand_eye = np.array([[0.0, -1, 0, 0.05], [1, 0, 0, 0], [0, 0, 1, 0.02], [0, 0, 0, 1]])  # 90 deg about z + offset
+    T_base_grasp = T_base_hand @ T_hand_eye @ T_cam
+    # the TCP is on the optical axis 0.55 m ahead: eye (0, 0, 0.55) -> hand (0.05, 0, 0.57) -> base (0.35, -0.1, 1.27)
+    np.testing.assert_allclose(T_base_grasp[:3, 3], [0.35, -0.1, 1.27])
+    np.testing.assert_allclose(T_base_grasp[:3, 1], [0, 1, 0], atol=1e-12)  # closing: camera x -> hand y
+    check_rigid(T_base_grasp, "chain")
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    fx=st.floats(200, 1500), fy=st.floats(200, 1500), cx=st.floats(0, 640), cy=st.floats(0, 480),
+    u=st.floats(0, 640), v=st.floats(0, 480), z=st.floats(0.1, 3.0), theta=st.floats(0, 180, exclude_max=True),
+)
+def test_the_grasp_origin_projects_onto_the_rectangle_centre(fx, fy, cx, cy, u, v, z, theta):
+    intr = CameraIntrinsics(640, 480, fx, fy, cx, cy)
+    T = grasp_poses(np.array([[u, v, 30.0, 10.0, theta]]), np.array([z]), intr)[0]
+    np.testing.assert_allclose(intr.project(T[:3, 3]), [u, v], atol=1e-6)
+    check_rigid(T, "grasp", 1e-9)
+    # a step along the grasp's y axis moves the projection along the closing direction on screen
+    step = intr.project(T[:3, 3] + 1e-3 * T[:3, 1]) - [u, v]
+    t = math.radians(theta)
+    cross = step[0] * -math.sin(t) - step[1] * math.cos(t)
+    assert cross == pytest.approx(0.0, abs=1e-6 * np.linalg.norm(step))
+    assert np.dot(step, [math.cos(t), -math.sin(t)]) > 0
+
+
+@pytest.mark.parametrize(
+    "matrix, match",
+    [
+        (np.eye(3), "4x4"),
+        (np.diag([1.0, 1, 1, 1]) * np.nan, "non-finite"),
+        (np.diag([2.0, 2, 2, 1]), "not orthonormal"),
+        (np.diag([1.0, 1, -1, 1]), "det"),
+        (np.diag([0.0, 0, 0, 1]), "singular"),
+        (np.vstack([np.eye(4)[:3], [0, 0, 1, 1]]), "last row"),
+    ],
+)
+def test_check_rigid_refuses(matrix, match):
+    with pytest.raises(StackgraspError, match=match) as err:
+        check_rigid(matrix, "pose.txt")
+    assert str(err.value).startswith("pose.txt: ") and "\n" not in str(err.value)
+
+
+def test_check_rigid_accepts_a_rounded_rotation():
+    a = math.radians(37)
+    R = np.round([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]], 6)
+    T = np.eye(4)
+    T[:3, :3] = R
+    np.testing.assert_array_equal(check_rigid(T, "T"), T)
+
+
+# --------------------------------------------------------------------------------------
+# collision zones
+
+
+CAM = CameraIntrinsics(200, 200, 500.0, 500.0, 99.5, 99.5)
+
+
+def test_finger_zones_by_hand():
+    # Z 0.5 m with f 500: 1 px = 1 mm. Opening 40 mm: inner edges 20 px from the centre; 8 mm thick, 22 mm wide
+    zones = finger_zones(np.array([[50.0, 50.0, 40.0, 10.0, 0.0]]), np.array([0.5]), np.array([0.04]), CAM, 0.022, 0.008)
+    np.testing.assert_allclose(zones[0], [[26.0, 50.0, 8.0, 22.0, 0.0], [74.0, 50.0, 8.0, 22.0, 0.0]])
+    zr = finger_zones(np.array([[50.0, 50.0, 40.0, 10.0, 0.0]]), np.array([0.5]), np.array([0.04]), CAM, width_from="rect")
+    assert zr[0, 0, 3] == 10.0
+
+
+def test_a_bar_beside_the_target_raises_the_landing_zone():
+    d = _table(0.6, 200)
+    d[90:111, 60:141] = 0.57  # the target, a bar 20 px tall (x 60..140)
+    rects = np.array([[100.0, 100.0, 40.0, 12.0, 90.0]])  # closing across the bar (vertical), zones at y 73-80 / 120-127
+    z = np.array([0.595])
+    opening = rects[:, 2] * 0.595 / 500
+    clear = zone_clearance(d, rects, z, opening, CAM)
+    assert clear[0] == pytest.approx(0.6 - 0.595, abs=1e-6)  # the table (float32 depth)
+    d[122:133, 80:121] = 0.55  # a neighbour 5 cm high beside the target, under one finger
+    clear = zone_clearance(d, rects, z, opening, CAM)
+    assert clear[0] == pytest.approx(0.55 - 0.595, abs=1e-6)
+    d[:] = 0.0  # no reading in either zone: unknown, not a collision
+    assert np.isnan(zone_clearance(d, rects, z, opening, CAM)[0])
+
+
+def test_collision_order_modes_are_stable():
+    c = np.array([True, False, True, False, False])
+    assert collision_order(c, "off").tolist() == [0, 1, 2, 3, 4]
+    assert collision_order(c, "reject").tolist() == [1, 3, 4]
+    assert collision_order(c, "rank").tolist() == [1, 3, 4, 0, 2]
+    with pytest.raises(ValueError):
+        collision_order(c, "on")
+
+
+# --------------------------------------------------------------------------------------
+# the pipeline with a stub stage 2
+
+
+class StubGrasp(torch.nn.Module):
+    """Stage 2 that returns fixed rectangles (crop pixels) and records its inputs."""
+
+    def __init__(self, rects: np.ndarray, scores: np.ndarray, input_size: int = 64, crop_size: int | None = None):
+        super().__init__()
+        self.config = GraspModelConfig(channels="rgd", input_size=input_size, crop_size=crop_size)
+        self.postprocess = SimpleNamespace(pre_nms_top_k=100)
+        self.rects, self.scores = torch.tensor(rects), torch.tensor(scores)
+        self.inputs: list[torch.Tensor] = []
+
+    def forward(self, x: torch.Tensor):
+        self.inputs.append(x.clone())
+        return [{"grasps": self.rects, "scores": self.scores}]
+
+
+BOX = np.array([100.0, 100.0, 80.0, 20.0, 0.0])  # the target bar x 60..140, y 90..110
+DETECTIONS = {"boxes": np.array([[30.0, 30.0, 20.0, 10.0, 0.0], BOX]), "scores": np.array([0.4, 0.9]), "labels": np.array([1, 0])}
+
+
+def _scene() -> tuple[np.ndarray, np.ndarray]:
+    rgb = np.zeros((200, 200, 3), np.uint8)
+    rgb[90:111, 60:141] = (200, 120, 40)
+    d = _table(0.6, 200)
+    d[90:111, 60:141] = 0.57
+    d[122:133, 80:121] = 0.55  # a neighbour under one finger of the first grasp
+    d[10:40, 150:190] = 0.0  # a depth hole
+    return rgb, d
+
+
+def _pipeline(image_rects: np.ndarray, scores: np.ndarray, **cfg) -> tuple[GraspPipeline, StubGrasp]:
+    m, _ = crop_matrix(BOX, 64, PipelineConfig().crop_margin, PipelineConfig().crop_min_side)
+    stub = StubGrasp(transform_grasps(image_rects, m), scores)
+    return GraspPipeline(None, stub, PipelineConfig(**cfg), class_names=["bar", "other"]), stub
+
+
+IMAGE_RECTS = np.array([
+    [100.0, 100.0, 40.0, 12.0, 90.0],  # on the target, one finger on the neighbour
+    [40.0, 150.0, 40.0, 12.0, 90.0],  # off the target
+    [132.0, 100.0, 40.0, 12.0, 90.0],  # on the target, clear
+    [143.0, 100.0, 40.0, 12.0, 90.0],  # just off the box (x 60..140), inside it dilated by 1.15: kept, clear
+])
+SCORES = np.array([0.9, 0.8, 0.7, 0.6])
+
+
+def test_pipeline_target_crop_mapping_filter_and_3d():
+    rgb, depth = _scene()
+    pipe, stub = _pipeline(IMAGE_RECTS, SCORES)
+    res = pipe(rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
+    assert res.target == 0 and np.allclose(res.target_box, BOX)  # sorted by score: the bar first
+    assert res.detections["labels"].tolist() == [0, 1]
+    # stage 2 saw the crop itself (no second crop or resize)
+    expect = crop_object(rgb, depth, BOX, 64, "rgd", pipe.config.crop_margin, pipe.config.crop_min_side).image
+    np.testing.assert_array_equal(stub.inputs[0][0].numpy().transpose(1, 2, 0), expect)
+    assert res.counts["candidates"] == 4 and res.counts["off_target"] == 1 and res.counts["kept"] == 3
+    kept = np.stack([g.rect_px for g in res.grasps])
+    np.testing.assert_allclose(kept[:, :4], IMAGE_RECTS[[0, 2, 3], :4], atol=1e-6)  # mapped back to image pixels
+    g = res.grasps[0]
+    # corners at y 80 / 120 on the table: Z = 0.6 - 0.005; the TCP 5 mm above the table, below the camera centre
+    assert g.depth_rule == "corners" and g.depth_m == pytest.approx(0.595)
+    assert g.opening_m == pytest.approx(40 * 0.595 / 500) and not g.too_wide
+    np.testing.assert_allclose(g.T_cam_grasp[:3, 3], [0.5 / 500 * 0.595, 0.5 / 500 * 0.595, 0.595], atol=1e-6)
+    np.testing.assert_allclose(g.T_base_grasp, T_TOP_DOWN @ g.T_cam_grasp)
+    np.testing.assert_allclose(g.T_base_grasp[:3, 3], [0.000595, -0.000595, 0.005], atol=1e-6)  # float32 depth
+    np.testing.assert_allclose(g.T_base_grasp[:3, 2], [0, 0, -1], atol=1e-12)  # approach straight down
+    assert g.collision and g.clearance_m == pytest.approx(0.55 - 0.595, abs=1e-6)
+    assert not res.grasps[1].collision
+    assert set(res.timings_ms) == {"stage1", "crop", "stage2", "depth_3d", "total"}
+    assert all(v >= 0 for v in res.timings_ms.values())
+    d = res.to_dict()
+    assert d["target_class"] == "bar" and len(d["grasps"]) == 3 and d["crop_matrix"] == res.crop.matrix.tolist()
+
+
+def test_collision_aware_rank_and_reject_and_max_grasps():
+    rgb, depth = _scene()
+    ranked = _pipeline(IMAGE_RECTS, SCORES, collision_aware="rank")[0](rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
+    assert [g.score for g in ranked.grasps] == pytest.approx([0.7, 0.6, 0.9])
+    rejected = _pipeline(IMAGE_RECTS, SCORES, collision_aware="reject")[0](rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
+    assert [g.score for g in rejected.grasps] == pytest.approx([0.7, 0.6]) and rejected.counts["rejected"] == 1
+    one = _pipeline(IMAGE_RECTS, SCORES, max_grasps=1)[0](rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
+    assert len(one.grasps) == 1
+
+
+def test_lift_grasps_drops_holes_and_flags_too_wide():
+    rgb, depth = _scene()
+    pipe, _ = _pipeline(IMAGE_RECTS, SCORES)
+    rects = np.array([[170.0, 25.0, 20.0, 10.0, 0.0], [100.0, 100.0, 160.0, 12.0, 0.0]])  # in the hole; 9.5 cm wide
+    out = pipe.lift_grasps(rects, np.array([0.9, 0.5]), depth, CAM, T_TOP_DOWN)
+    assert len(out) == 1 and out[0].score == 0.5
+    assert out[0].too_wide and out[0].opening_m == pytest.approx(0.085)
+    res = _pipeline(np.vstack([IMAGE_RECTS, [[100.0, 100.0, 20.0, 10.0, 0.0]]]), np.r_[SCORES, 0.1])[0]
+    depth[85:116, 85:116] = np.nan  # the fifth rectangle's corners, windows and interior are all holes
+    r = res(rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
+    assert r.counts["no_depth"] >= 1 and all(np.isfinite(g.depth_m) for g in r.grasps)
+
+
+def test_no_detection_no_target_and_bad_inputs():
+    rgb, depth = _scene()
+    pipe, _ = _pipeline(IMAGE_RECTS, SCORES)
+    empty = {"boxes": np.zeros((0, 5)), "scores": np.zeros(0), "labels": np.zeros(0, int)}
+    res = pipe(rgb, depth, CAM, T_TOP_DOWN, detections=empty)
+    assert res.target is None and res.grasps == [] and res.to_dict()["target_box"] is None
+    with pytest.raises(StackgraspError, match="T_base_cam"):
+        pipe(rgb, depth, CAM, np.diag([1.0, 1, 2, 1]), detections=DETECTIONS)
+    with pytest.raises(StackgraspError, match="depth size"):
+        pipe(rgb, depth[:, :-1], CAM, T_TOP_DOWN, detections=DETECTIONS)
+    with pytest.raises(StackgraspError, match="intrinsics are for"):
+        pipe(rgb, depth, INTR, T_TOP_DOWN, detections=DETECTIONS)
+    with pytest.raises(StackgraspError, match="no detector"):
+        pipe(rgb, depth, CAM, T_TOP_DOWN)
+    with pytest.raises(StackgraspError, match="crop_size"):
+        GraspPipeline(None, StubGrasp(IMAGE_RECTS, SCORES, crop_size=48))
+    with pytest.raises(StackgraspError, match="depth_rule"):
+        PipelineConfig(depth_rule="mean").validate()
