@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from stackgrasp.errors import StackgraspError
+from stackgrasp.loop.oracle import PERCEPTIONS
 from stackgrasp.utils.io import write_json_atomic
 
 __all__ = [
@@ -67,7 +68,6 @@ __all__ = [
     "trial_seed",
 ]
 
-PERCEPTIONS = ("models", "oracle-detection", "oracle")
 COLLISION_CHOICES = {"off": "off", "on": "rank", "rank": "rank", "reject": "reject"}
 METRIC_KEYS = ("trials", "detection_success", "hgsr", "declutter_rate", "grasp_success_per_attempt",
                "erroneous_touches_per_attempt", "attempts", "perception_ms")
@@ -196,16 +196,11 @@ def _pipeline(cfg: SimBenchConfig):
     return _PIPELINE["pipe"]
 
 
-def _perception(mode: str, pipe, cell):
-    from stackgrasp.loop.oracle import OracleDetection, OracleGrasps
-
-    return {"models": lambda: pipe, "oracle-detection": lambda: OracleDetection(pipe, cell), "oracle": lambda: OracleGrasps(pipe, cell)}[mode]()
-
-
 def run_trial(cfg: SimBenchConfig, n: int, trial: int, out_dir: str | PathLike[str]) -> dict[str, Any]:
     """Run one trial and return its result row (the loop summary plus ``n``, ``trial``, ``seed``, per-step perception times)."""
     from stackgrasp.loop import LoopConfig, run_cell
     from stackgrasp.loop.demo import default_max_attempts
+    from stackgrasp.loop.oracle import perception_for
     from stackgrasp.robot.sim import SimCell
 
     seed = trial_seed(cfg.seed, n, trial)
@@ -214,7 +209,7 @@ def run_trial(cfg: SimBenchConfig, n: int, trial: int, out_dir: str | PathLike[s
     with SimCell.from_pile(n, seed) as cell:
         loop_cfg = LoopConfig.for_cell(cell.config.motion, max_attempts=default_max_attempts(n),
                                        max_consecutive_failures=cfg.max_consecutive_failures, save_frames=cfg.save_frames)
-        res = run_cell(cell, _perception(cfg.perception, pipe, cell), loop_cfg, run_dir=Path(out_dir) / "runs" / f"n{n}" / f"t{trial:03d}",
+        res = run_cell(cell, perception_for(cfg.perception, pipe, cell), loop_cfg, run_dir=Path(out_dir) / "runs" / f"n{n}" / f"t{trial:03d}",
                        overwrite=True, n_objects=n, run_info={"bench": cfg.identity(), "n": n, "trial": trial, "seed": seed})
     return {"n": n, "trial": trial, "seed": seed, **res.summary,
             "perception_steps_ms": [t for r in res.rows if (t := r.perception_total_ms) is not None],

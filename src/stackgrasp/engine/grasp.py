@@ -19,8 +19,9 @@ from stackgrasp.data.cornell import (
 from stackgrasp.engine.trainer import TrainConfig, unwrap_model
 from stackgrasp.errors import StackgraspError
 from stackgrasp.metrics.grasp import evaluate_grasps
+from stackgrasp.models.checkpoint import load_weights, read_checkpoint
 from stackgrasp.models.grasp.anchors import kmeans_anchor_sizes
-from stackgrasp.models.grasp.detector import GRASP_MODELS, GraspDetector, GraspModelConfig, checkpoint_payload
+from stackgrasp.models.grasp.detector import CHECKPOINT_KIND, GRASP_MODELS, GraspDetector, GraspModelConfig, checkpoint_payload
 from stackgrasp.models.grasp.inference import predict_grasps
 
 
@@ -32,6 +33,9 @@ class GraspTrainConfig:
     model: dict[str, Any] = field(default_factory=dict)
     anchors: str = "kmeans"  # kmeans (3 sizes over the training grasps) | config (model.anchor_sizes)
     pretrained: str | None = None  # local torchvision state dict of the backbone
+    # fine-tune: start from all weights of a stage-2 checkpoint (e.g. models/cornell-rgd.pt); its
+    # anchors (rescaled to model.input_size) replace k-means ones, since its head was trained on them
+    weights: str | None = None
     data: CornellDataConfig = field(default_factory=CornellDataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
@@ -57,12 +61,29 @@ class GraspTrainTask:
         common = dict(channels=mc.channels, depth_in_blue=mc.depth_in_blue, crop_size=mc.crop_size, input_size=mc.input_size)
         self._train = CornellGraspDataset(self.train_samples, augment=cfg.data.augment, seed=cfg.data.seed, **common)
         self._val = CornellGraspDataset(self.val_samples, augment=None, **common)
-        if cfg.anchors == "kmeans":
+        self._init: dict[str, Any] | None = self._read_init_weights() if cfg.weights else None
+        if self._init is not None:
+            scale = self.model_cfg.input_size / float(self._init["model_config"]["input_size"])
+            self.model_cfg.anchor_sizes = (np.asarray(self._init["anchor_sizes"], dtype=np.float64) * scale).round(3).tolist()
+        elif cfg.anchors == "kmeans":
             # k-means on the ground truth as the network sees it (deterministic crop + resize)
             wh = np.concatenate([self._val_like_train_sizes(i) for i in range(len(self._train))])
             self.model_cfg.anchor_sizes = kmeans_anchor_sizes(wh, 3, seed=cfg.data.seed).round(3).tolist()
         elif cfg.anchors != "config":
             raise StackgraspError(f"anchors must be 'kmeans' or 'config', got {cfg.anchors!r}")
+
+    def _read_init_weights(self) -> dict[str, Any]:
+        """The checkpoint of ``cfg.weights``, checked against this run's architecture."""
+        path = self.cfg.weights
+        ckpt = read_checkpoint(path, CHECKPOINT_KIND, "grasp-detector")
+        src = GraspModelConfig.from_dict(ckpt["model_config"])
+        mc = self.model_cfg
+        for key in ("backbone", "channels", "feature_stride", "num_angles", "head_channels", "quality"):
+            if getattr(src, key) != getattr(mc, key):
+                raise StackgraspError(
+                    f"weights={path}: model.{key} is {getattr(src, key)!r} there but {getattr(mc, key)!r} in this run"
+                )
+        return ckpt
 
     def _val_like_train_sizes(self, i: int) -> np.ndarray:
         from stackgrasp.data.transforms import transform_grasps
@@ -71,7 +92,10 @@ class GraspTrainTask:
 
     # --- TrainTask
     def build_model(self) -> nn.Module:
-        return GraspDetector(self.model_cfg, self.cfg.pretrained)
+        model = GraspDetector(self.model_cfg, self.cfg.pretrained)
+        if self._init is not None:
+            load_weights(model, self._init, self.cfg.weights).train()
+        return model
 
     def train_dataset(self) -> CornellGraspDataset:
         return self._train

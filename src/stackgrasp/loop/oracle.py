@@ -32,7 +32,11 @@ from stackgrasp.errors import StackgraspError
 from stackgrasp.loop.referee import TruthLabelLike
 from stackgrasp.pipeline import GraspPipeline, PipelineResult
 
-__all__ = ["OracleDetection", "OracleGrasps", "oracle_detections"]
+__all__ = ["PERCEPTIONS", "OracleDetection", "OracleGrasps", "oracle_detections", "perception_for"]
+
+
+PERCEPTIONS = ("models", "oracle-detection", "oracle")
+"""Perception modes: the learned pipeline, or the truth for stage 1, or for both stages."""
 
 
 class _Truth(Protocol):
@@ -116,3 +120,14 @@ class OracleGrasps:
         times["depth_3d"] = 1e3 * (time.perf_counter() - t)
         times["total"] = 1e3 * (time.perf_counter() - t0)
         return PipelineResult(det, list(self.pipeline.class_names), 0, grasps, times, {"candidates": len(rects), "kept": len(grasps)})
+
+
+def perception_for(mode: str, pipeline: GraspPipeline, cell: _ValidatingCell) -> Any:
+    """The loop's perception for a mode of :data:`PERCEPTIONS` (``models``: the pipeline itself)."""
+    if mode == "models":
+        return pipeline
+    if mode == "oracle-detection":
+        return OracleDetection(pipeline, cell)
+    if mode == "oracle":
+        return OracleGrasps(pipeline, cell)
+    raise StackgraspError(f"perception: expected one of {', '.join(PERCEPTIONS)}, got {mode!r}")

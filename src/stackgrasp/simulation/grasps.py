@@ -55,7 +55,9 @@ class GraspConfig:
             through them (collision filtering), and the fingertips' height comes from the
             object itself (no lower than its underside along the closing line, found by
             upward rays with the others out of the way) and the table: the Jacquard-style
-            validity of a grasp on that object. ``False`` tries it in the pile, so that
+            validity of a grasp on that object. Objects outside the target's support chain
+            are moved out of the scene for the trials (they play no part in them).
+            ``False`` tries it in the pile, so that
             grasps whose fingers hit neighbours fail (collision-aware labels).
     """
 
@@ -88,13 +90,15 @@ class GraspCandidate:
 
 @dataclass(frozen=True)
 class GraspLabel:
-    """A tried candidate: ``success``, the trial ``outcome`` and whether other objects were touched."""
+    """A tried candidate: ``success``, the trial ``outcome``, whether other objects were touched and
+    how far the target had moved before the gripper first touched it."""
 
     instance_id: int
     rect: np.ndarray
     success: bool
     outcome: str
     touched_others: bool
+    target_shift: float = 0.0  # metres the target had moved when the gripper first touched it
 
     def to_dict(self) -> dict:
         return {
@@ -102,6 +106,7 @@ class GraspLabel:
             "success": self.success,
             "outcome": self.outcome,
             "touched_others": self.touched_others,
+            "target_shift": round(float(self.target_shift), 6),
         }
 
 
@@ -262,6 +267,7 @@ def label_grasps(
     results: list[GraspLabel] = []
     table = seg == world.table
     table_depth = float(np.median(depth[table])) if table.any() else float(np.nanmax(depth))
+    support = world.supports()  # as the scene lies (contacts of the last step)
     try:
         for lab in labels:
             if not lab.top_layer:
@@ -277,16 +283,34 @@ def label_grasps(
                 )
             else:
                 cands = sample_grasp_candidates(mask, depth, camera, rng, cfg.trials_per_object, cfg)
+            # alone: the gripper passes through the target's supports (what it rests on, and what
+            # those rest on ...); objects outside that chain play no part in the trial and are moved
+            # away, which makes each physics step several times cheaper
+            chain = _support_chain(support, lab.body) if cfg.alone else set()
             for cand in cands:
                 pb.restoreState(stateId=state, physicsClientId=world.client)
-                res = gripper.try_grasp(world, lab.body, cand.tcp, cand.yaw, cand.opening, ignore=others if cfg.alone else None)
-                results.append(GraspLabel(lab.instance_id, cand.rect, res.success, res.outcome, res.touched_others))
+                if cfg.alone:
+                    _move_away(world, others - chain)
+                res = gripper.try_grasp(world, lab.body, cand.tcp, cand.yaw, cand.opening, ignore=chain if cfg.alone else None)
+                results.append(GraspLabel(lab.instance_id, cand.rect, res.success, res.outcome, res.touched_others, res.target_shift))
     finally:
         pb.restoreState(stateId=state, physicsClientId=world.client)
         gripper.park()
         pb.removeState(state, physicsClientId=world.client)
         pb.removeBody(gripper.body, physicsClientId=world.client)
     return results
+
+
+def _support_chain(support: dict[int, set[int]], body: int) -> set[int]:
+    """The objects ``body`` rests on, directly or through others (the table excluded)."""
+    chain: set[int] = set()
+    todo = [body]
+    while todo:
+        for b in support.get(todo.pop(), set()):
+            if b in support and b not in chain and b != body:  # objects only: the table is not a key
+                chain.add(b)
+                todo.append(b)
+    return chain
 
 
 def _move_away(world: PileWorld, bodies: set[int]) -> None:

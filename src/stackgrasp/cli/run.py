@@ -1,0 +1,71 @@
+"""``stackgrasp run ...``: the pile-clearing loop on a cell, and re-scoring a run folder."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+
+@click.group("run")
+def run_group() -> None:
+    """Run the sequential pile-clearing loop (simulated cell), or re-score a run folder from its rows."""
+
+
+@run_group.command("sim")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Run folder (must not hold a run).")
+@click.option("--objects", "n_objects", default=5, show_default=True, type=int, help="Objects in the pile.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Pile seed (SimCell.from_pile).")
+@click.option("--perception", type=click.Choice(["models", "oracle-detection", "oracle"]), default="models", show_default=True,
+              help="models: both learned stages; oracle-detection / oracle: the simulator's truth for stage 1 / both.")
+@click.option("--collision-aware", type=click.Choice(["off", "rank", "reject"]), default="off", show_default=True)
+@click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True)
+@click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
+@click.option("--grasp-weights", type=click.Path(dir_okay=False),
+              help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
+@click.option("--max-attempts", type=click.IntRange(min=1), help="Attempt limit [default: 2 * objects + 2].")
+@click.option("--max-failures", default=3, show_default=True, type=click.IntRange(min=1), help="Consecutive failed attempts that stop the loop.")
+@click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write an annotated frame per step.")
+@click.option("--threads", default=1, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
+def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_aware: str, depth_rule: str,
+            detector_weights: str | None, grasp_weights: str | None, max_attempts: int | None, max_failures: int,
+            overlays: bool, threads: int) -> None:
+    """Clear one simulated pile with the loop, a line per step; the run folder gets every row and the summary."""
+    from stackgrasp.benchmarks.sim import SimBenchConfig, parse_sizes
+    from stackgrasp.loop import LoopConfig, run_cell
+    from stackgrasp.loop.demo import default_max_attempts, format_step
+    from stackgrasp.loop.oracle import perception_for
+    from stackgrasp.pipeline import load_pipeline
+    from stackgrasp.robot.sim import SimCell
+
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    parse_sizes(str(n_objects))
+    cfg = SimBenchConfig(sizes=(n_objects,), trials=1, perception=perception, collision_aware=collision_aware, seed=seed,
+                         detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule).validate()
+    for note in cfg.notes:
+        click.echo(f"note: {note}", err=True)
+    pipe = load_pipeline(cfg.detector_weights, cfg.grasp_weights, cfg.pipeline_config())
+    with SimCell.from_pile(n_objects, seed) as cell:
+        perceive = perception_for(perception, pipe, cell)
+        loop_cfg = LoopConfig.for_cell(cell.config.motion, max_attempts=max_attempts or default_max_attempts(n_objects),
+                                       max_consecutive_failures=max_failures, save_overlays=overlays)
+        res = run_cell(cell, perceive, loop_cfg, run_dir=out_dir, n_objects=n_objects,
+                       run_info={"command": "run sim", **cfg.to_json()}, on_step=lambda r: click.echo(format_step(r)))
+    click.echo(json.dumps(res.summary, indent=1))
+
+
+@run_group.command("rescore")
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the summary as JSON.")
+def run_rescore(run_dir: str, json_path: str | None) -> None:
+    """The summary of a run folder from its attempts.jsonl alone (also of a run that was killed)."""
+    from stackgrasp.loop import rescore_run
+    from stackgrasp.utils.io import write_json_atomic
+
+    summary = rescore_run(run_dir)
+    click.echo(json.dumps(summary, indent=1))
+    if json_path:
+        write_json_atomic(json_path, summary)
