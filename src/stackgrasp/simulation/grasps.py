@@ -50,14 +50,14 @@ class GraspConfig:
         palm_clearance: the fingertips go at most ``finger_length - palm_clearance`` below the
             object's top, so the palm does not land on a tall object.
         gripper: gripper geometry and motion.
-        alone: judge each grasp on the object as it lies, alone: every other object stays in
-            place (so a target lying on others keeps its support) but the gripper passes
-            through them (collision filtering), and the fingertips' height comes from the
+        alone: judge each grasp on the object as it lies, alone: what holds it where it lies
+            (the objects it touches or rests on, and what those rest on, down to the table)
+            stays in place, so a target lying on others keeps its support, but the gripper
+            passes through those (collision filtering); every other object plays no part and
+            is moved out of the scene for the trial. The fingertips' height comes from the
             object itself (no lower than its underside along the closing line, found by
             upward rays with the others out of the way) and the table: the Jacquard-style
-            validity of a grasp on that object. Objects outside the target's support chain
-            are moved out of the scene for the trials (they play no part in them).
-            ``False`` tries it in the pile, so that
+            validity of a grasp on that object. ``False`` tries it in the pile, so that
             grasps whose fingers hit neighbours fail (collision-aware labels).
     """
 
@@ -267,7 +267,12 @@ def label_grasps(
     results: list[GraspLabel] = []
     table = seg == world.table
     table_depth = float(np.median(depth[table])) if table.any() else float(np.nanmax(depth))
-    support = world.supports()  # as the scene lies (contacts of the last step)
+    # who holds whom, from the contacts (with forces) of one step taken from this state and undone:
+    # the contacts of the last step are not part of a saved state, and may be from before a restore
+    world.step(1)
+    support = world.supports()
+    contacts = world.supports(min_normal_z=-2.0)  # every contact, whatever its direction
+    pb.restoreState(stateId=state, physicsClientId=world.client)
     try:
         for lab in labels:
             if not lab.top_layer:
@@ -283,10 +288,10 @@ def label_grasps(
                 )
             else:
                 cands = sample_grasp_candidates(mask, depth, camera, rng, cfg.trials_per_object, cfg)
-            # alone: the gripper passes through the target's supports (what it rests on, and what
-            # those rest on ...); objects outside that chain play no part in the trial and are moved
-            # away, which makes each physics step several times cheaper
-            chain = _support_chain(support, lab.body) if cfg.alone else set()
+            # alone: the gripper passes through what holds the target (what it touches or rests on,
+            # and what those rest on ...); objects outside that chain play no part in the trial and
+            # are moved away, which makes each physics step several times cheaper
+            chain = _support_chain(support, lab.body, contacts.get(lab.body, set())) if cfg.alone else set()
             for cand in cands:
                 pb.restoreState(stateId=state, physicsClientId=world.client)
                 if cfg.alone:
@@ -301,10 +306,12 @@ def label_grasps(
     return results
 
 
-def _support_chain(support: dict[int, set[int]], body: int) -> set[int]:
-    """The objects ``body`` rests on, directly or through others (the table excluded)."""
-    chain: set[int] = set()
-    todo = [body]
+def _support_chain(support: dict[int, set[int]], body: int, touching: set[int] = frozenset()) -> set[int]:
+    """The objects that hold ``body`` where it lies: those it touches (``touching``: any contact,
+    e.g. a neighbour it leans on) and those it or they rest on, directly or through others (the
+    table excluded)."""
+    chain: set[int] = {b for b in touching if b in support and b != body}
+    todo = [body, *chain]
     while todo:
         for b in support.get(todo.pop(), set()):
             if b in support and b not in chain and b != body:  # objects only: the table is not a key
