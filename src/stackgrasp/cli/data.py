@@ -249,7 +249,7 @@ def augment_cmd(
     cut from the set at random positions; earlier objects overlapped with IoU > IOU_THRESHOLD
     are marked occluded. Augment training images only.
     """
-    from stackgrasp.simulation.augment import AugmentConfig, augment_scattered_stacking
+    from stackgrasp.data.augment import AugmentConfig, augment_scattered_stacking
 
     _existing_dir(src, "the dataset to augment")
     _check(per_image >= 1, f"--per-image must be at least 1, got {per_image}")

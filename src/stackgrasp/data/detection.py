@@ -27,7 +27,7 @@ Scattered-stacking augmentation (paper section 3.2) is done on the fly: with
 ``stacking_copies = k`` the training set gets ``k`` extra samples per canvas image (the paper:
 5 per stacked image); each one pastes 1-4 top-layer objects cut from the *training* images
 (exact silhouettes when the folder has instance masks, else their rotated boxes) into its
-canvas with :func:`stackgrasp.simulation.augment.paste_objects`, which marks an earlier
+canvas with :func:`stackgrasp.data.augment.paste_objects`, which marks an earlier
 object occluded when a later paste overlaps its box with IoU > 0.2. Because the cut pool and
 canvases are the training split only, nothing of the validation images leaks into training,
 and each epoch draws new pastes. All randomness of a sample comes from a generator seeded by
@@ -520,7 +520,7 @@ class DotaDetectionDataset(Dataset):
         return np.concatenate(parts) if parts else np.zeros((0, 2))
 
     def _build_stacking_pool(self) -> None:
-        from stackgrasp.simulation.augment import _cut_object, _load_masks
+        from stackgrasp.data.augment import _cut_object, _load_masks
 
         cfg = self.augment
         assert cfg is not None
@@ -552,7 +552,7 @@ class DotaDetectionDataset(Dataset):
             self._canvases = []  # nothing to paste
 
     def _stacked_sample(self, canvas: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        from stackgrasp.simulation.augment import AugmentConfig, paste_objects
+        from stackgrasp.data.augment import AugmentConfig, paste_objects
 
         cfg = self.augment
         assert cfg is not None

@@ -8,7 +8,7 @@
   gripper and grasp labels validated by trying them.
 * :mod:`~stackgrasp.simulation.dataset` -- resumable, deterministic dataset generation.
 * :mod:`~stackgrasp.simulation.export` -- stage-2 crops in Cornell layout.
-* :mod:`~stackgrasp.simulation.augment` -- the paper's scattered-stacking augmentation.
+* the paper's scattered-stacking augmentation lives in :mod:`stackgrasp.data.augment` (a data transform; re-exported here).
 * :mod:`~stackgrasp.simulation.card` -- split files and the dataset card.
 * :mod:`~stackgrasp.simulation.preview` -- labels drawn over images.
 * :mod:`~stackgrasp.simulation.bullet` -- the one PyBullet import (clear error when missing).
@@ -17,7 +17,7 @@ PyBullet (and torch, through :mod:`stackgrasp.geometry`) are imported lazily, so
 this package is cheap and works without PyBullet.
 """
 
-from stackgrasp.simulation.augment import AugmentConfig, augment_scattered_stacking
+from stackgrasp.data.augment import AugmentConfig, augment_scattered_stacking
 from stackgrasp.simulation.camera import CameraIntrinsics, SimCamera, d415_intrinsics, top_down_pose
 from stackgrasp.simulation.card import dataset_statistics, write_dataset_card, write_splits
 from stackgrasp.simulation.dataset import RenderConfig, simulate_dataset, simulate_scene

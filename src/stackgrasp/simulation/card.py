@@ -196,7 +196,8 @@ def grasp_support_statistics(recs: list[dict[str, Any]]) -> dict[str, dict[str, 
             g["trials"] += len(o["grasps"])
             g["successes"] += sum(bool(t["success"]) for t in o["grasps"])
             for t in o["grasps"]:
-                g["outcomes"][t["outcome"]] = g["outcomes"].get(t["outcome"], 0) + 1
+                oc = t.get("outcome", "unknown")  # records written by hand may leave it out
+                g["outcomes"][oc] = g["outcomes"].get(oc, 0) + 1
     for g in groups.values():
         g["graspable_share"] = g["graspable"] / g["objects"] if g["objects"] else None
         g["trial_success"] = g["successes"] / g["trials"] if g["trials"] else None

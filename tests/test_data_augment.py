@@ -11,7 +11,7 @@ import pytest
 from stackgrasp.data.formats import read_dota_labels, write_dota_labels
 from stackgrasp.errors import MissingFileError
 from stackgrasp.geometry import rbox_to_corners
-from stackgrasp.simulation.augment import AugmentConfig, augment_scattered_stacking, paste_objects
+from stackgrasp.data.augment import AugmentConfig, augment_scattered_stacking, paste_objects
 from stackgrasp.simulation.card import dataset_statistics, write_dataset_card, write_splits
 
 
@@ -31,7 +31,7 @@ def _folder(tmp_path):
 
 
 def test_paste_marks_the_earlier_object_occluded_when_iou_exceeds_threshold():
-    from stackgrasp.simulation.augment import _Cut
+    from stackgrasp.data.augment import _Cut
 
     canvas = np.zeros((100, 100, 3), np.uint8)
     patch = np.full((20, 20, 3), 255, np.uint8)
