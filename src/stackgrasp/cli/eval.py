@@ -196,3 +196,32 @@ def grasp_model_cmd(weights: Path, data: Path, split: str, pred_out: Path | None
         out["weights"] = str(weights)
         write_json_atomic(json_path, out)
         click.echo(f"wrote {json_path}")
+
+
+@eval_group.command("sim-grasps")
+@click.option("--weights", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Grasp-detector checkpoint (.pt).")
+@click.option("--scenes", type=int, default=100, show_default=True, help="Held-out scenes to rebuild and grasp in.")
+@click.option("--seed", type=int, default=1, show_default=True, help="Their dataset seed (data simulate --seed; 0 made the training scenes).")
+@click.option("--first", type=int, default=0, show_default=True, help="First scene index.")
+@click.option("--mode", type=click.Choice(["pile", "alone"]), default="pile", show_default=True,
+              help="Execute each grasp in the pile as it lies, or as the labels judge grasps (alone).")
+@click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
+              help="How the pipeline sets the grasp depth.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Write per-object results and figures here.")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def sim_grasps_cmd(weights: Path, scenes: int, seed: int, first: int, mode: str, depth_rule: str, json_path: Path | None, progress: bool) -> None:
+    """Top-1 grasps of WEIGHTS on every top-layer object of held-out simulated scenes, executed by the simulated gripper.
+
+    Each object's true visible box stands in for stage 1; crop, stage 2, depth and 3D are the
+    pipeline's. Prints the share of top-1 grasps that lift the object, by what it rests on.
+    """
+    from stackgrasp.benchmarks.grasp_sim import evaluate_sim_grasps, format_sim_grasps
+    from stackgrasp.pipeline import PipelineConfig
+    from stackgrasp.utils.io import write_json_atomic
+
+    res = evaluate_sim_grasps(weights, scenes=scenes, seed=seed, first=first, mode=mode,
+                              pipeline_config=PipelineConfig(depth_rule=depth_rule), progress=progress)
+    click.echo(format_sim_grasps(res))
+    if json_path is not None:
+        write_json_atomic(json_path, res)
+        click.echo(f"wrote {json_path}")

@@ -27,7 +27,7 @@ from stackgrasp.simulation.gripper import GripperConfig, SimGripper
 from stackgrasp.simulation.labels import ObjectLabel
 from stackgrasp.simulation.scene import PileWorld
 
-__all__ = ["GraspCandidate", "GraspLabel", "GraspConfig", "label_grasps", "sample_grasp_candidates"]
+__all__ = ["GraspCandidate", "GraspConfig", "GraspLabel", "holding_chain", "label_grasps", "move_out_of_scene", "sample_grasp_candidates"]
 
 
 @dataclass(frozen=True)
@@ -282,7 +282,7 @@ def label_grasps(
             pb.restoreState(stateId=state, physicsClientId=world.client)  # the scene as rendered, not as the last trial left it
             if cfg.alone:
                 seen = np.where(mask, depth, table_depth).astype(depth.dtype)
-                _move_away(world, others)  # for the underside rays only; restored below
+                move_out_of_scene(world, others)  # for the underside rays only; restored below
                 cands = sample_grasp_candidates(
                     mask, seen, camera, rng, cfg.trials_per_object, cfg, floor=lambda pts, b=lab.body: _underside(world, b, pts)
                 )
@@ -291,11 +291,11 @@ def label_grasps(
             # alone: the gripper passes through what holds the target (what it touches or rests on,
             # and what those rest on ...); objects outside that chain play no part in the trial and
             # are moved away, which makes each physics step several times cheaper
-            chain = _support_chain(support, lab.body, contacts.get(lab.body, set())) if cfg.alone else set()
+            chain = holding_chain(support, lab.body, contacts.get(lab.body, set())) if cfg.alone else set()
             for cand in cands:
                 pb.restoreState(stateId=state, physicsClientId=world.client)
                 if cfg.alone:
-                    _move_away(world, others - chain)
+                    move_out_of_scene(world, others - chain)
                 res = gripper.try_grasp(world, lab.body, cand.tcp, cand.yaw, cand.opening, ignore=chain if cfg.alone else None)
                 results.append(GraspLabel(lab.instance_id, cand.rect, res.success, res.outcome, res.touched_others, res.target_shift))
     finally:
@@ -306,7 +306,7 @@ def label_grasps(
     return results
 
 
-def _support_chain(support: dict[int, set[int]], body: int, touching: set[int] = frozenset()) -> set[int]:
+def holding_chain(support: dict[int, set[int]], body: int, touching: set[int] = frozenset()) -> set[int]:
     """The objects that hold ``body`` where it lies: those it touches (``touching``: any contact,
     e.g. a neighbour it leans on) and those it or they rest on, directly or through others (the
     table excluded)."""
@@ -320,7 +320,7 @@ def _support_chain(support: dict[int, set[int]], body: int, touching: set[int] =
     return chain
 
 
-def _move_away(world: PileWorld, bodies: set[int]) -> None:
+def move_out_of_scene(world: PileWorld, bodies: set[int]) -> None:
     """Put ``bodies`` far away below the table (out of every ray's and camera's reach)."""
     pb = import_pybullet()
 
