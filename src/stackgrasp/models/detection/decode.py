@@ -16,17 +16,18 @@ from stackgrasp.models.detection.box_coder import YOLOBoxCoder, YOLOGrid
 
 
 def rotated_batched_nms(
-    boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, iou_threshold: float
+    boxes: torch.Tensor,
+    scores: torch.Tensor,
+    labels: torch.Tensor,
+    iou_threshold: float,
+    max_keep: int | None = None,
 ) -> torch.Tensor:
-    """Per-class rotated NMS (:func:`stackgrasp.geometry.rbox_nms`): boxes of different
-    classes never suppress each other. Returns kept indices by descending score."""
+    """Per-class rotated NMS (:func:`stackgrasp.geometry.rbox_nms` with ``labels``): boxes of
+    different classes never suppress each other. Returns kept indices by descending score, at
+    most ``max_keep`` (None: all)."""
     if boxes.shape[0] == 0:
         return torch.zeros(0, dtype=torch.long, device=boxes.device)
-    b = boxes.double().clone()
-    # move each class far away from the others; the rotated IoU of disjoint boxes is exactly 0
-    reach = float((b[:, :2].abs().amax() + b[:, 2:4].amax()) * 2 + 1)
-    b[:, 0] += labels.double() * reach
-    return rbox_nms(b, scores, iou_threshold)
+    return rbox_nms(boxes, scores, iou_threshold, labels=labels, max_keep=max_keep)
 
 
 class YOLOPostProcessor:
@@ -76,7 +77,7 @@ class YOLOPostProcessor:
             scores, labels, boxes = scores[ok], labels[ok], boxes[ok]
             nms_labels = torch.zeros_like(labels) if self.class_agnostic else labels
             if self.box_coder.rotated:
-                kept = rotated_batched_nms(boxes, scores, nms_labels, self.nms_threshold)
+                kept = rotated_batched_nms(boxes, scores, nms_labels, self.nms_threshold, self.max_detections)
             else:
                 kept = batched_nms(box_convert(boxes[:, :4], "cxcywh", "xyxy"), scores, nms_labels, self.nms_threshold)
             kept = kept[: self.max_detections]

@@ -57,7 +57,7 @@ class GraspPostProcessor:
             ok = valid_grasps(grasps)
             grasps, scores = grasps[ok], scores[ok]
             if grasps.shape[0]:
-                kept = rbox_nms(grasps, scores, self.nms_threshold)[: self.max_detections]
+                kept = rbox_nms(grasps, scores, self.nms_threshold, max_keep=self.max_detections)
                 grasps, scores = grasps[kept], scores[kept]
             out.append({"grasps": grasps, "scores": scores})
         return out

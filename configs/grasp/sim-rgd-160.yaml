@@ -1,4 +1,4 @@
-# Stage 2 for simulated scenes: G-ResNet (ResNet18 trunk, stride 16) on the crops of top-layer
+# Stage 2 for simulated scenes: G-ResNet (ResNet18 trunk, stride 16, 160 px: 10x10 cells) on the crops of top-layer
 # objects that `stackgrasp data export-grasps` makes from a simulated dataset with grasp labels
 # (the same crop function as the pipeline: stackgrasp.data.crop.crop_object, R,G,D with the
 # depth from pcdNNNNd.tiff normalised per crop). Fine-tuned from the Cornell model (same trunk
@@ -7,7 +7,7 @@ name: g-resnet18
 weights: models/cornell-rgd.pt
 model:
   feature_stride: 16
-  input_size: 224
+  input_size: 160
   head_channels: 256
   channels: rgd
   depth_in_blue: false
@@ -15,13 +15,13 @@ model:
   pre_nms_top_k: 50
 anchors: kmeans
 data:
-  root: data/sim-grasp-crops
+  root: data/sim-grasp-crops-160  # stackgrasp data export-grasps data/sim-grasp --out data/sim-grasp-crops-160 --crop-size 160
   split: image
   val_fraction: 0.1
   seed: 0
   augment:
     shift_min: 0
-    shift_max: 12
+    shift_max: 8
     rotation: 180
     scale_min: 0.9
     scale_max: 1.1
@@ -32,7 +32,7 @@ data:
     saturation: 0.1
     depth_noise: 0.01
 train:
-  epochs: 12
+  epochs: 10
   batch_size: 16
   optimizer: adamw
   lr: 0.0005
