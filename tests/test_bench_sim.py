@@ -132,7 +132,9 @@ def test_folder_of_other_settings_is_refused(tmp_path):
 
 def test_config_validation():
     for kw, what in (({"trials": 0}, "--trials"), ({"perception": "magic"}, "--perception"), ({"collision_aware": "maybe"}, "--collision-aware"),
-                     ({"seed": -1}, "--seed"), ({"sizes": (2, 40)}, "--objects"), ({"grasp_weights": "/nonexistent/g.pt"}, "grasp weights")):
+                     ({"seed": -1}, "--seed"), ({"sizes": (2, 40)}, "--objects"), ({"grasp_weights": "/nonexistent/g.pt"}, "grasp weights"),
+                     ({"clearance": -0.001}, "--clearance"), ({"clearance": 0.2}, "--clearance"), ({"clearance": float("nan")}, "--clearance"),
+                     ({"depth_rule": "bottom"}, "depth_rule")):
         with pytest.raises(StackgraspError, match=what):
             SimBenchConfig(**kw).validate()
     cfg = SimBenchConfig(sizes=(2,), collision_aware="on").validate()
@@ -140,10 +142,25 @@ def test_config_validation():
     assert cfg.pipeline_config().collision_aware == "rank"
 
 
+def test_depth_rule_and_clearance_reach_the_pipeline_and_the_json(tmp_path):
+    cfg = SimBenchConfig(sizes=(2,), trials=1, depth_rule="top", clearance=0.012).validate()
+    pc = cfg.pipeline_config()
+    assert (pc.depth_rule, pc.surface_clearance_m) == ("top", 0.012)
+    ident = cfg.identity()
+    assert ident["depth_rule"] == "top" and ident["clearance"] == 0.012
+    assert ident["cell"]["motion"]["speed"] == 1.0 and ident["cell"]["remove_settled"] is True  # the cell's settings count too
+    rep = run_sim_benchmark(cfg, tmp_path / "a", progress=False, trial_fn=fake_trial)
+    assert rep["config"]["depth_rule"] == "top" and rep["config"]["clearance"] == 0.012
+    json.dumps(rep)
+    # another clearance is another benchmark: its folder is not resumed
+    with pytest.raises(StackgraspError, match="other settings .*clearance"):
+        run_sim_benchmark(SimBenchConfig(sizes=(2,), trials=1, depth_rule="top").validate(), tmp_path / "a", progress=False, trial_fn=fake_trial)
+
+
 @pytest.mark.parametrize(
     "args, message",
     [(["--objects", "0-3"], "--objects"), (["--objects", "2-30"], "1..22"), (["--trials", "0"], "--trials"),
-     (["--workers", "0"], "--workers"), (["--grasp-weights", "/nonexistent/g.pt"], "not found")],
+     (["--workers", "0"], "--workers"), (["--grasp-weights", "/nonexistent/g.pt"], "not found"), (["--clearance", "-0.01"], "--clearance")],
 )
 def test_cli_bad_input_exits_2(args, message, tmp_path):
     res = CliRunner().invoke(main, ["bench", "sim", *args, "--out", str(tmp_path)])

@@ -46,7 +46,8 @@ def test_format_step_by_hand():
 
 @pytest.mark.parametrize("args, message", [(["--objects", "0"], "--objects"), (["--objects", "23"], "1..22"),
                                            (["--grasp-weights", "/nonexistent/g.pt"], "not found"),
-                                           (["--detector-weights", "/nonexistent/d.pt"], "not found")])
+                                           (["--detector-weights", "/nonexistent/d.pt"], "not found"),
+                                           (["--clearance", "0.5"], "--clearance")])
 def test_demo_bad_input_exits_2(args, message, tmp_path):
     res = CliRunner().invoke(main, ["demo", "--out", str(tmp_path / "run"), *args])
     assert res.exit_code == 2, res.output
@@ -57,7 +58,8 @@ def test_demo_on_a_small_pile(tmp_path):
     if not (REPO / "models" / "sim-detector.pt").is_file():
         pytest.skip("committed models not found")
     out = tmp_path / "run"
-    res = CliRunner().invoke(main, ["demo", "--out", str(out), "--objects", "2", "--seed", "0", "--threads", "1"])
+    res = CliRunner().invoke(main, ["demo", "--out", str(out), "--objects", "2", "--seed", "0", "--threads", "1",
+                                    "--depth-rule", "centre", "--clearance", "0.004"])
     assert res.exit_code == 0, res.output
     rows = read_attempts(out)
     lines = [ln for ln in res.output.splitlines() if ln.startswith(("attempt ", "step "))]
@@ -68,7 +70,20 @@ def test_demo_on_a_small_pile(tmp_path):
     assert summary == rescore_run(out) and summary["n_objects"] == 2
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["command"] == "demo" and cfg["models"]["detector"].endswith("sim-detector.pt")
+    assert cfg["pipeline"]["depth_rule"] == "centre" and cfg["pipeline"]["surface_clearance_m"] == 0.004
     assert "objects in the bin" in res.output.splitlines()[-1]
     # the same folder is not silently overwritten
     again = CliRunner().invoke(main, ["demo", "--out", str(out), "--objects", "2"])
     assert again.exit_code == 2 and "already holds a run" in again.output
+
+
+def test_pipeline_config_checks_the_exposed_settings():
+    from stackgrasp.errors import StackgraspError
+
+    pc = D.pipeline_config("rank", "top", 0.01)
+    assert (pc.collision_aware, pc.depth_rule, pc.surface_clearance_m) == ("rank", "top", 0.01)
+    assert D.pipeline_config().surface_clearance_m == 0.005  # the pipeline's default
+    for kw, what in (({"clearance": -0.001}, "--clearance"), ({"clearance": True}, "--clearance"), ({"clearance": D.MAX_CLEARANCE}, "--clearance"),
+                     ({"depth_rule": "bottom"}, "depth_rule"), ({"collision_aware": "maybe"}, "collision_aware")):
+        with pytest.raises(StackgraspError, match=what):
+            D.pipeline_config(**kw)

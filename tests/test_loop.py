@@ -138,7 +138,7 @@ class _Arm(Arm):
             raise RobotError("protective stop")
         if c.behaviour() == "refuse" and c.phase == "approach":
             raise LimitError("workspace", "TCP z = -0.0100 m is outside [0.000, 0.750] m")
-        c.moves.append((c.phase, np.array(T), speed))
+        c.moves.append((c.phase, np.array(T), speed, acceleration))
         phase = c.phase
         if c.after_close is not None:  # without a referee no phase is named: the two moves after closing
             phase = c.phase if c.phase != "none" else ("lift", "carry", "retreat")[min(c.after_close, 2)]
@@ -166,7 +166,7 @@ class _Grip(Gripper):
 
     def open(self, width=None):
         c = self.cell
-        if c.in_hand is not None and np.allclose(c.hand, PLACE):
+        if c.in_hand is not None and np.allclose(c.hand[:3, 3], PLACE[:3, 3]):  # over the bin (either twin)
             c.in_hand.in_bin, c.in_hand.in_workspace, c.in_hand.held = True, False, False
         elif c.in_hand is not None:
             c.in_hand.held = False
@@ -258,34 +258,103 @@ def test_pose_sequence_sent_to_the_arm_by_hand():
     np.testing.assert_allclose(R[:, 2], [0.0, 0.5, -0.8660254], atol=1e-7)
     T = pose(R, [0.1, 0.2, 0.05])
     cell = FakeCell(1, ["success"], grasp_T=T)
-    run(cell, pre_grasp_height=0.1, lift_height=0.15, carry_height=0.35, speed=0.3, acceleration=1.0, approach_speed=0.05, approach_acceleration=0.2)
+    run(cell, pre_grasp_height=0.1, lift_height=0.15, carry_height=0.35, speed=0.3, acceleration=1.0, approach_speed=0.05,
+        approach_acceleration=0.2, carry_acceleration=0.6, slow_distance=0.02)
     phases = [m[0] for m in cell.moves]
-    assert phases == ["observe", "approach", "descend", "lift", "carry", "carry", "carry", "retreat", "retreat", "observe"]
+    assert phases == ["observe", "approach", "descend", "descend", "lift", "lift", "carry", "carry", "retreat", "retreat", "observe"]
     pos = [m[1][:3, 3] for m in cell.moves]
     np.testing.assert_allclose(pos[0], OBSERVE[:3, 3])
     np.testing.assert_allclose(pos[1], [0.1, 0.2 - 0.05, 0.05 + 0.0866025], atol=1e-6)  # pre-grasp: t - 0.1 * a
-    np.testing.assert_allclose(pos[2], [0.1, 0.2, 0.05])  # the grasp
-    np.testing.assert_allclose(pos[3], [0.1, 0.2, 0.2])  # lift: straight up in the base frame
-    np.testing.assert_allclose(pos[4], [0.1, 0.2, 0.35])  # up to the carry height
-    np.testing.assert_allclose(pos[5], [0.4, 0.0, 0.35])  # across, above the place pose
-    np.testing.assert_allclose(pos[6], PLACE[:3, 3])  # down to the place pose
-    np.testing.assert_allclose(pos[7], PLACE[:3, 3] + [0, 0, 0.15])  # retreat: straight up
-    np.testing.assert_allclose(pos[8], OBSERVE[:3, 3])
-    for k in (1, 2, 3, 4):
+    np.testing.assert_allclose(pos[2], [0.1, 0.2 - 0.01, 0.05 + 0.0173205], atol=1e-6)  # fast down to t - 0.02 * a
+    np.testing.assert_allclose(pos[3], [0.1, 0.2, 0.05])  # slowly onto the grasp
+    np.testing.assert_allclose(pos[4], [0.1, 0.2, 0.07])  # lift: 2 cm slowly, straight up in the base frame
+    np.testing.assert_allclose(pos[5], [0.1, 0.2, 0.35])  # then fast: 0.15 above the grasp is below the carry height, so up to it
+    np.testing.assert_allclose(pos[6], [0.4, 0.0, 0.35])  # across, above the place pose
+    np.testing.assert_allclose(pos[7], PLACE[:3, 3])  # down to the place pose
+    np.testing.assert_allclose(pos[8], [0.4, 0.0, 0.35])  # retreat: straight up to the carry height
+    np.testing.assert_allclose(pos[9], OBSERVE[:3, 3])
+    for k in (1, 2, 3, 4, 5):
         np.testing.assert_allclose(cell.moves[k][1][:3, :3], R)  # the grasp orientation until the transfer
-    for k in (5, 6):
+    # at the place pose the gripper's closing direction is the place pose's, or turned half a turn about z: the nearer
+    turned = np.diag([-1.0, -1.0, 1.0]) @ PLACE[:3, :3]
+    assert np.trace(R.T @ turned) < np.trace(R.T @ PLACE[:3, :3])  # here (30 vs 180 degrees) the place pose's own
+    for k in (6, 7):
         np.testing.assert_allclose(cell.moves[k][1][:3, :3], PLACE[:3, :3])
     speeds = [m[2] for m in cell.moves]
-    assert speeds[2] == speeds[3] == 0.05 and speeds[1] == speeds[4] == 0.3  # descent and lift slow
+    assert speeds[3] == speeds[4] == 0.05  # the end of the descent and the start of the lift slow
+    assert speeds[1] == speeds[2] == speeds[5] == speeds[6] == speeds[7] == speeds[8] == 0.3  # the rest fast
+    accelerations = [m[3] for m in cell.moves]
+    assert accelerations[3] == accelerations[4] == 0.2
+    assert accelerations[5] == accelerations[6] == accelerations[7] == 0.6  # what the gripper holds is carried gentler
+    assert accelerations[1] == accelerations[2] == accelerations[8] == accelerations[9] == 1.0  # empty transfers
     # the perception got T_base_cam = arm.pose() @ T_hand_eye at the observation pose
     np.testing.assert_allclose(cell.perceived_T[0][:3, 3], [0.0, -0.05, 0.6])
 
 
+def test_the_grasp_twin_that_turns_less_is_executed_and_the_release_opens_as_wide_as_the_grasp():
+    rz170 = np.array([[np.cos(np.radians(170)), -np.sin(np.radians(170)), 0], [np.sin(np.radians(170)), np.cos(np.radians(170)), 0], [0, 0, 1]])
+    T = pose(DOWN @ rz170, [0.1, 0.2, 0.05])  # 170 degrees from the observation pose; its twin 10
+    cell = FakeCell(1, ["success"], grasp_T=T)
+    row = run(cell).rows[0]
+    twin = pose(DOWN @ rz170 @ np.diag([-1.0, -1.0, 1.0]), [0.1, 0.2, 0.05])
+    executed = [m[1] for m in cell.moves if m[0] in ("approach", "descend")]
+    assert executed and all(np.allclose(M[:3, :3], twin[:3, :3]) for M in executed)
+    np.testing.assert_allclose(executed[-1], twin)  # the grasp point itself, the other way round
+    assert row.grasp["half_turned"] is True and np.allclose(row.grasp["T_base_grasp"], T)  # the row keeps the pipeline's pose
+    assert row.outcome == "success" and row.gripper["released_m"] == row.gripper["opened_m"] == 0.05
+
+
+def test_a_slow_distance_beyond_the_pre_grasp_and_lift_heights_makes_those_moves_slow():
+    T = pose(DOWN, [0.1, 0.2, 0.05])
+    cell = FakeCell(1, ["success"], grasp_T=T)
+    run(cell, pre_grasp_height=0.05, lift_height=0.05, slow_distance=0.05, carry_height=0.1, speed=0.3, approach_speed=0.05)
+    assert [m[0] for m in cell.moves][:5] == ["observe", "approach", "descend", "lift", "carry"]
+    assert [m[2] for m in cell.moves][1:4] == [0.3, 0.05, 0.05]
+    # the place pose is above the carry height and the hand already above it after the release: straight back
+    assert [m[0] for m in cell.moves][-3:] == ["carry", "retreat", "observe"]
+
+
 def test_loop_config_for_cell_takes_the_motion_settings():
-    motion = SimpleNamespace(speed=0.4, acceleration=1.2, approach_speed=0.07, approach_acceleration=0.3,
-                             pre_grasp_height=0.09, lift_height=0.11, carry_height=0.3, release_wait=0.6)
+    motion = SimpleNamespace(speed=0.4, acceleration=1.2, approach_speed=0.07, approach_acceleration=0.3, slow_distance=0.02,
+                             carry_acceleration=0.8, pre_grasp_height=0.09, lift_height=0.11, carry_height=0.3, release_wait=0.6)
     cfg = LoopConfig.for_cell(motion, max_attempts=5)
     assert (cfg.speed, cfg.approach_speed, cfg.pre_grasp_height, cfg.carry_height, cfg.max_attempts) == (0.4, 0.07, 0.09, 0.3, 5)
+    assert cfg.slow_distance == 0.02 and cfg.carry_acceleration == 0.8
+    pytest.importorskip("pybullet")
+    from stackgrasp.robot.limits import MotionLimits
+    from stackgrasp.robot.sim import MotionConfig
+
+    m, lim = MotionConfig(), MotionLimits()
+    assert (m.speed, m.acceleration) == (lim.max_speed, lim.max_acceleration)  # transfers at the cell's limits
+    d = LoopConfig.for_cell(m)
+    assert (d.speed, d.acceleration, d.slow_distance, d.carry_height) == (m.speed, m.acceleration, m.slow_distance, m.carry_height)
+    assert (d.approach_speed, d.approach_acceleration, d.carry_acceleration) == (m.approach_speed, m.approach_acceleration, m.carry_acceleration)
+    assert LoopConfig().carry_acceleration == m.carry_acceleration and LoopConfig().speed == m.speed  # the two defaults agree
+
+
+def test_twins_are_the_same_grasp_and_the_one_that_turns_less_is_taken():
+    from stackgrasp.loop.motion import half_turned, nearest_twin
+
+    def rz(deg):
+        c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        return np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])
+
+    c, s_ = np.cos(np.radians(20)), np.sin(np.radians(20))
+    tilted = pose(DOWN @ np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]]), [0.1, 0.2, 0.05])
+    twin = half_turned(tilted)
+    np.testing.assert_allclose(twin[:3, 3], tilted[:3, 3])  # the same point
+    np.testing.assert_allclose(twin[:3, 2], tilted[:3, 2])  # the same approach (also when tilted)
+    np.testing.assert_allclose(twin[:3, 1], -tilted[:3, 1])  # the closing line, the other way round
+    np.testing.assert_allclose(half_turned(twin), tilted, atol=1e-15)
+    for yaw, turned in ((0.0, False), (80.0, False), (100.0, True), (180.0, True), (-100.0, True), (-80.0, False)):
+        got, flag = nearest_twin(PLACE, pose(rz(yaw) @ PLACE[:3, :3], [0.1, 0.1, 0.2]))
+        assert flag is turned
+        np.testing.assert_allclose(got, half_turned(PLACE) if turned else PLACE, atol=1e-12)
+    # two references: the smaller of the two largest turns (here 60 vs 120 degrees)
+    got, flag = nearest_twin(PLACE, pose(rz(60.0) @ PLACE[:3, :3], [0, 0, 0]), pose(rz(120.0) @ PLACE[:3, :3], [0, 0, 0]))
+    assert not flag
+    got, flag = nearest_twin(PLACE, pose(rz(100.0) @ PLACE[:3, :3], [0, 0, 0]), pose(rz(150.0) @ PLACE[:3, :3], [0, 0, 0]))
+    assert flag  # 150 vs 80 degrees
 
 
 def test_motion_helpers():
@@ -412,6 +481,54 @@ def test_match_target_and_detection_correct():
     assert match_target(np.array([300.0, 50, 10, 10, 0]), []).iou == 0.0
 
 
+class LazyCell(FakeCell):
+    """A FakeCell that also offers the cheap boxes-only labels and a settle step, counting the calls."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.calls = {"frame_truth": 0, "frame_boxes": 0}
+        self.settled_in: list[str] = []
+
+    def frame_truth(self):
+        self.calls["frame_truth"] += 1
+        return super().frame_truth()
+
+    def frame_boxes(self):
+        self.calls["frame_boxes"] += 1
+        return [SimpleNamespace(body=t.body, name=t.name, category=t.category, top_layer=None, rbox=t.rbox) for t in super().frame_truth()]
+
+    def settle(self):
+        self.settled_in.append(self.phase)
+        return True
+
+
+@pytest.mark.parametrize("first_on_top", [True, False])
+def test_lazy_truth_gives_the_eager_outcomes_and_detection_success(first_on_top):
+    script = ["success", "miss", "wrong", "success", "success"]
+
+    def make(cls):
+        cell = cls(4, script, touches=[{"close": {10, 11}}, {"descend": {11}}, {}, {"approach": {13}}])
+        cell.objs[0].top_layer = first_on_top
+        cell.objs[2].top_layer = False
+        return cell
+
+    lazy_cell, eager_cell = make(LazyCell), make(LazyCell)
+    lazy, eager = run(lazy_cell), run(eager_cell, truth_every_step=True)
+    assert lazy_cell.calls["frame_truth"] == 1 and lazy_cell.calls["frame_boxes"] == len(lazy.rows) - 1
+    assert eager_cell.calls["frame_boxes"] == 0 and eager_cell.calls["frame_truth"] == len(eager.rows)
+    assert lazy.summary == eager.summary and lazy.summary["detection_success"] is first_on_top
+    for a, b in zip(lazy.rows, eager.rows):
+        assert (a.outcome, a.placed, a.erroneous_touches) == (b.outcome, b.placed, b.erroneous_touches)
+        if a.truth is not None:
+            assert {k: v for k, v in a.truth.items() if k not in ("top_layer", "detection_correct")} == \
+                   {k: v for k, v in b.truth.items() if k not in ("top_layer", "detection_correct")}
+    assert lazy.rows[0].truth == eager.rows[0].truth  # the first step is judged on the full truth
+    assert all(r.truth["top_layer"] is None and r.truth["detection_correct"] is None for r in lazy.rows[1:] if r.truth)
+    assert all(isinstance(r.truth["top_layer"], bool) for r in eager.rows if r.truth)  # the eager run knows every layer
+    # the world was let come to rest before every verdict, in its own phase
+    assert lazy_cell.settled_in == ["settle"] * lazy.summary["attempts"]
+
+
 def test_wrong_class_or_occluded_first_target_is_a_failed_detection():
     cell = FakeCell(2, ["success", "success"])
     cell.objs[0].top_layer = False
@@ -525,3 +642,44 @@ def test_smoke_real_loop_on_a_two_object_pile(tmp_path):
             gone = {o["body"] for o in r.placed} | {o["body"] for o in r.knocked_out}
             assert r.objects_before - r.objects_after == len(gone)
             assert set(r.erroneous_touches["by_phase"]) == {"approach", "descend", "close"}
+
+
+# -- oracle grasps -------------------------------------------------------------------------
+class _OraclePipe:
+    """The pipeline's face for the oracle: class names, config, and a lift that drops rectangles at negative x."""
+
+    class_names = CLASSES
+
+    def __init__(self, collision_aware="off"):
+        self.config = SimpleNamespace(collision_aware=collision_aware)
+
+    def lift_grasps(self, rects, scores, depth, intrinsics, T_base_cam, box):
+        return [SimpleNamespace(rect_px=r.copy(), score=float(s)) for r, s in zip(rects, scores) if r[0] >= 0]
+
+
+class _OracleCell:
+    def __init__(self, full):
+        self.full, self.calls = np.asarray(full, float).reshape(-1, 5), []
+
+    def frame_truth(self):
+        return [SimpleNamespace(body=7, name="pen_0", category="pen", top_layer=True, rbox=np.array([50.0, 50, 30, 10, 0]),
+                                visible_pixels=300)]
+
+    def validated_grasps(self, body, max_clean=None):
+        self.calls.append((body, max_clean))
+        return self.full[:1] if max_clean == 1 else self.full  # the full run's first (clean) row, or all
+
+
+@pytest.mark.parametrize("first_x, collision, calls, best_x", [
+    (50.0, "off", [(7, 1)], 50.0),  # stops at the first clean success: the full run's best
+    (-1.0, "off", [(7, 1), (7, None)], 60.0),  # the pipeline drops that one: the full list after all
+    (50.0, "rank", [(7, None)], 50.0),  # collision-aware: every candidate
+])
+def test_oracle_grasps_stop_early_only_where_the_best_grasp_stays_the_same(first_x, collision, calls, best_x):
+    from stackgrasp.loop.oracle import OracleGrasps
+
+    cell = _OracleCell([[first_x, 50, 20, 8, 90], [60.0, 50, 20, 8, 80], [55.0, 52, 20, 8, 85]])
+    res = OracleGrasps(_OraclePipe(collision), cell)(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.float32), None, np.eye(4))
+    assert cell.calls == calls and res.target == 0
+    assert res.grasps[0].rect_px[0] == best_x
+    assert set(res.timings_ms) >= {"stage2", "depth_3d", "total"}

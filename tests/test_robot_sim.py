@@ -98,8 +98,14 @@ def test_move_to_reaches_the_target_pose_with_the_commanded_profile(rpy):
         d, a = pose_error(cell.arm.pose(), T)
         assert d < 5e-4 and math.degrees(a) < 0.1
         dist, angle = pose_error(start, T)
-        n_path = len(trapezoid_profile(max(dist, angle * cell.config.tracking.rotation_radius), 0.4, 1.2, cell.world.config.time_step))
-        assert cell.raw_arm.last_move_steps == n_path + cell.config.tracking.settle_steps
+        tr = cell.config.tracking
+        n_path = len(trapezoid_profile(max(dist, angle * tr.rotation_radius), 0.4, 1.2, cell.world.config.time_step))
+        # the profile's set-points, then a wait of 1..settle_steps steps: until the tool has arrived
+        settled = cell.raw_arm.last_move_steps - n_path
+        assert 1 <= settled <= tr.settle_steps
+        if settled < tr.settle_steps:
+            d_end, a_end = pose_error(cell.arm.pose(), T)
+            assert d_end <= tr.settle_tolerance and math.degrees(a_end) <= tr.settle_angle_deg
         v = np.linalg.norm(np.diff(np.array(seen), axis=0), axis=1) / cell.world.config.time_step
         assert v.max() <= 0.4 * 1.05  # the TCP never ran faster than asked (5 %: the constraint's lag)
 
@@ -392,3 +398,101 @@ def test_pile_sizes_the_simulator_cannot_build_are_one_line_errors(n):
         SimCell.from_pile(n, 0)
     with pytest.raises(StackgraspError, match="seed"):
         SimCell.from_pile(2, -1)
+
+
+# -- speed-ups that must not change what is judged ------------------------------------------------------
+
+
+def _bodies_in_world(client: int) -> set[int]:
+    return {pb.getBodyUniqueId(i, physicsClientId=client) for i in range(pb.getNumBodies(physicsClientId=client))}
+
+
+def test_objects_settled_in_the_bin_or_on_the_floor_leave_the_world_and_still_count():
+    from stackgrasp.loop.referee import count_in_workspace, judge_attempt
+
+    with SimCell.from_pile(3, 7, STILL) as cell:
+        c = cell.world.client
+        a, b, rest = cell.world.objects
+        before = cell.object_states()
+        # a: into the bin, falling; b: beyond the table's edge, onto the floor
+        pb.resetBasePositionAndOrientation(a.body, [0.40, 0.0, 0.06], [0, 0, 0, 1], physicsClientId=c)
+        pb.resetBaseVelocity(a.body, [0.0, 0.0, -0.5], [0, 0, 0], physicsClientId=c)
+        pb.resetBasePositionAndOrientation(b.body, [0.0, 0.9, -0.6], [0, 0, 0, 1], physicsClientId=c)
+        pb.resetBaseVelocity(b.body, [0.0, 0.0, -0.5], [0, 0, 0], physicsClientId=c)
+        cell._physics.step(1)
+        cell.camera.capture()  # both still moving: nothing leaves yet
+        assert cell.removed == {} and len(cell.world.objects) == 3
+        assert cell.settle(3.0)
+        settled = cell.object_states()
+        assert settled[0].in_bin and not settled[0].in_workspace and settled[1].position[2] < -0.6
+        cell.camera.capture()
+        assert set(cell.removed) == {a.body, b.body} and [o.body for o in cell.world.objects] == [rest.body]
+        assert not {a.body, b.body} & _bodies_in_world(c)
+        after = cell.object_states()  # still every object, in instance-id order, as they were when they left
+        assert [s.instance_id for s in after] == [1, 2, 3] and [s.body for s in after] == [a.body, b.body, rest.body]
+        for got, want in zip(after[:2], settled[:2]):
+            assert (got.body, got.in_bin, got.in_workspace, got.held) == (want.body, want.in_bin, want.in_workspace, want.held)
+            assert np.array_equal(got.position, want.position)
+        assert after[0].in_bin and not after[1].in_bin and not after[1].in_workspace
+        assert count_in_workspace(after) == 1
+        j = judge_attempt(a.body, before, None, after, False)
+        assert j.outcome == "success" and j.placed == [a.body] and j.knocked_out == [b.body]
+        assert [lab.body for lab in cell.frame_truth()] == [rest.body]  # the truth of the capture is of what is left
+        p0 = cell.world.pose(rest)[0]
+        cell.wait(0.2)  # the physics of what is left goes on
+        assert np.linalg.norm(cell.world.pose(rest)[0] - p0) < 1e-3
+    with SimCell.from_pile(1, 7, SimCellConfig(render=RenderConfig(light_jitter=False), remove_settled=False)) as cell:
+        o = cell.world.objects[0]
+        pb.resetBasePositionAndOrientation(o.body, [0.40, 0.0, 0.03], [0, 0, 0, 1], physicsClientId=cell.world.client)
+        assert cell.settle(2.0)
+        cell.camera.capture()
+        assert cell.removed == {} and cell.object_states()[0].in_bin  # switched off: it stays
+
+
+def test_frame_boxes_are_the_truths_boxes_without_the_top_layer_test():
+    with SimCell.from_pile(4, 1, STILL) as cell:
+        cell.camera.capture()
+        boxes = cell.frame_boxes()
+        truth = cell.frame_truth()
+        assert [b.body for b in boxes] == [t.body for t in truth] and [b.name for b in boxes] == [t.name for t in truth]
+        assert any(t.top_layer for t in truth) and all(b.top_layer is None for b in boxes)
+        for b, t in zip(boxes, truth):
+            assert b.visible_pixels == t.visible_pixels and b.category == t.category
+            assert (b.rbox is None) == (t.rbox is None)
+            if b.rbox is not None:
+                assert np.array_equal(b.rbox, t.rbox)
+
+
+def test_settle_steps_until_the_objects_rest():
+    with SimCell.from_pile(1, 4, STILL) as cell:
+        o = cell.world.objects[0]
+        steps = cell.steps
+        assert cell.settle() and cell.steps == steps  # already at rest: not a step
+        pb.resetBaseVelocity(o.body, [0.0, 0.0, 1.0], [0, 0, 0], physicsClientId=cell.world.client)  # tossed up
+        assert not cell.settle(0.05)  # too short to land
+        assert cell.settle(2.0) and cell.world.at_rest()
+        assert 0.2 / cell.world.config.time_step < cell.steps - steps < 2.05 / cell.world.config.time_step
+
+
+def test_validated_grasps_early_stop_gives_the_full_runs_best_grasp():
+    with SimCell.from_pile(3, 2, STILL) as cell:
+        cell.camera.capture()
+        top = [lab.body for lab in cell.frame_truth() if lab.top_layer and lab.rbox is not None]
+        assert top
+        state = (cell.arm.pose(), [cell.world.pose(o)[0] for o in cell.world.objects])
+        found = 0
+        for body in top:
+            full = cell.validated_grasps(body)
+            early = cell.validated_grasps(body, max_clean=1)
+            assert len(early) <= len(full)
+            if len(full):
+                found += 1
+                assert np.array_equal(early[0], full[0])  # the executed grasp is the same
+                assert all(any(np.array_equal(r, f) for f in full) for r in early)
+                break
+            assert len(early) == 0
+        assert found
+        assert np.array_equal(state[0], cell.arm.pose())
+        assert all(np.array_equal(p, cell.world.pose(o)[0]) for p, o in zip(state[1], cell.world.objects))
+        with pytest.raises(StackgraspError, match="max_clean"):
+            cell.validated_grasps(top[0], max_clean=0)

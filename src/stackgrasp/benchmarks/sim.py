@@ -10,6 +10,14 @@ Perception (``--perception``): ``models`` (both learned stages), ``oracle-detect
 top-layer objects, learned grasps), ``oracle`` (true objects and the simulator's validated
 grasps), :mod:`stackgrasp.loop.oracle`. ``--collision-aware``: the pipeline's
 ``collision_aware`` (``on`` = ``rank``: grasps whose finger zones collide go last).
+``--depth-rule`` and ``--clearance``: the pipeline's ``depth_rule`` (``corners``, the paper's,
+``centre`` or ``top``) and ``surface_clearance_m`` (how far above the surface the corners rule
+finds the TCP stops), so the table can say which depth rule works best.
+
+The cell and the loop run with their defaults (``SimCellConfig()``, ``LoopConfig.for_cell``):
+transfers at the cell's limits, only the end of the descent and the start of the lift slow,
+objects settled in the bin taken out of the physics world. Their motion settings are part of
+a run's identity, so a folder of trials run with other settings is never resumed.
 
 Metrics per pile size and overall (all trials pooled); rates are fractions in [0, 1], ``None``
 when undefined (no attempt):
@@ -134,6 +142,7 @@ class SimBenchConfig:
     detector_weights: str | None = None
     grasp_weights: str | None = None
     depth_rule: str = "corners"
+    clearance: float = 0.005
     max_consecutive_failures: int = 3
     save_frames: bool = False
     models_sha: dict[str, str | None] = field(default_factory=dict)
@@ -157,21 +166,27 @@ class SimBenchConfig:
             raise StackgraspError(f"--seed: expected a whole number >= 0, got {self.seed}")
         if self.max_consecutive_failures < 1:
             raise StackgraspError(f"max_consecutive_failures: expected >= 1, got {self.max_consecutive_failures}")
+        self.pipeline_config()  # --depth-rule, --clearance
         det, grasp, notes = resolve_models(self.detector_weights, self.grasp_weights)
         return SimBenchConfig(**{**asdict(self), "sizes": tuple(self.sizes), "detector_weights": str(det), "grasp_weights": str(grasp),
                                  "models_sha": {"detector": _sha(str(det)), "grasp": _sha(str(grasp))}, "notes": tuple(notes)})
 
     def pipeline_config(self):
-        from stackgrasp.pipeline import PipelineConfig
+        from stackgrasp.loop.demo import pipeline_config
 
-        return PipelineConfig(depth_rule=self.depth_rule, collision_aware=COLLISION_CHOICES[self.collision_aware]).validate()
+        return pipeline_config(COLLISION_CHOICES[self.collision_aware], self.depth_rule, self.clearance)
 
     def identity(self) -> dict[str, Any]:
-        """What a trial's result depends on (compared on resume): all but sizes, trials, paths and notes."""
+        """What a trial's result depends on (compared on resume): all but sizes, trials, paths and notes,
+        plus the cell's motion settings and whether settled objects leave the physics world."""
+        from stackgrasp.robot.sim import SimCellConfig
+
         d = asdict(self)
         for k in ("sizes", "trials", "detector_weights", "grasp_weights", "notes", "save_frames"):
             d.pop(k)
         d["collision_aware"] = COLLISION_CHOICES[self.collision_aware]
+        cell = SimCellConfig()
+        d["cell"] = {"motion": asdict(cell.motion), "remove_settled": cell.remove_settled}
         return d
 
     def to_json(self) -> dict[str, Any]:

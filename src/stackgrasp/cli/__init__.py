@@ -40,9 +40,13 @@ def main() -> None:
               help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
 @click.option("--collision-aware", type=click.Choice(["off", "rank", "reject"]), default="off", show_default=True,
               help="Rank down or reject grasps whose finger landing zones hold something higher.")
+@click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
+              help="Grasp depth rule of the pipeline (corners: the paper's).")
+@click.option("--clearance", default=0.005, show_default=True, type=float,
+              help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m).")
 @click.option("--threads", default=2, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
 def demo(out_dir: str | None, n_objects: int, seed: int, detector_weights: str | None, grasp_weights: str | None,
-         collision_aware: str, threads: int) -> None:
+         collision_aware: str, depth_rule: str, clearance: float, threads: int) -> None:
     """Clear a simulated pile of stacked objects end to end with the committed models: a line per attempt,
     an annotated frame per step, a contact sheet and a summary in the run folder."""
     from stackgrasp.loop.demo import run_demo
@@ -51,7 +55,8 @@ def demo(out_dir: str | None, n_objects: int, seed: int, detector_weights: str |
         import torch
 
         torch.set_num_threads(threads)
-    run_demo(out_dir, n_objects, seed, detector_weights, grasp_weights, collision_aware, echo=click.echo)
+    run_demo(out_dir, n_objects, seed, detector_weights, grasp_weights, collision_aware, echo=click.echo,
+             depth_rule=depth_rule, clearance=clearance)
 
 
 def _register() -> None:

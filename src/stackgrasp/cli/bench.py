@@ -33,7 +33,7 @@ def _report_latency(rows: list, repeats: int, json_path: str | None, image: str 
 @click.option("--repeats", default=5, show_default=True, help="Timed runs per operation (median reported).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
 def bench_geometry(n_iou: int, n_nms: int, repeats: int, json_path: str | None) -> None:
-    """rbox_iou and rbox_nms: exact (shapely) vs fast (torch) path."""
+    """rbox_iou and rbox_nms: exact (shapely) vs fast (NumPy clipping with exact fallback) path."""
     from stackgrasp.benchmarks.geometry import run_geometry_benchmark
 
     result = run_geometry_benchmark(n_iou=n_iou, n_nms=n_nms, repeats=repeats)
@@ -197,6 +197,8 @@ def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int,
               help="Rank down (on = rank) or reject grasps whose finger landing zones hold something higher.")
 @click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
               help="Grasp depth rule of the pipeline (corners: the paper's).")
+@click.option("--clearance", default=0.005, show_default=True, type=float,
+              help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Benchmark seed (trial piles derive from it).")
 @click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
 @click.option("--grasp-weights", type=click.Path(dir_okay=False),
@@ -207,8 +209,8 @@ def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int,
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the figures as JSON.")
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), help="Draw the bar plot beside the paper's (PNG).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def bench_sim(objects: str, trials: int, workers: int, perception: str, collision_aware: str, depth_rule: str, seed: int,
-              detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
+def bench_sim(objects: str, trials: int, workers: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,
+              seed: int, detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
               json_path: str | None, plot_path: str | None, quiet: bool) -> None:
     """The simulated Table 5: fresh stacked piles cleared by the loop; per pile size top-object detection,
     HGSR, declutter rate, grasp success and erroneous touches per attempt, perception time."""
@@ -219,14 +221,14 @@ def bench_sim(objects: str, trials: int, workers: int, perception: str, collisio
         raise StackgraspError(f"--workers: expected at least 1, got {workers}")
     cfg = SimBenchConfig(sizes=parse_sizes(objects), trials=trials, perception=perception, collision_aware=collision_aware,
                          seed=seed, detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
-                         save_frames=save_frames).validate()
+                         clearance=clearance, save_frames=save_frames).validate()
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
     out = out_dir or f"runs/bench-sim/{perception}-collision-{collision_aware}-seed{seed}"
     report = run_sim_benchmark(cfg, out, workers=workers, progress=not quiet)
     click.echo(markdown_table(report))
     c = report["config"]
-    click.echo(f"perception {perception}, collision-aware {collision_aware}, depth rule {depth_rule}, seed {seed}; "
+    click.echo(f"perception {perception}, collision-aware {collision_aware}, depth rule {depth_rule} (clearance {clearance:g} m), seed {seed}; "
                f"{c['trials_run']} trials run, {c['trials_resumed']} resumed, {c['wall_s']:.0f} s on {workers} worker(s); results in {out}")
     if json_path:
         write_json_atomic(json_path, report)

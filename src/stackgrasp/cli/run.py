@@ -19,7 +19,10 @@ def run_group() -> None:
 @click.option("--perception", type=click.Choice(["models", "oracle-detection", "oracle"]), default="models", show_default=True,
               help="models: both learned stages; oracle-detection / oracle: the simulator's truth for stage 1 / both.")
 @click.option("--collision-aware", type=click.Choice(["off", "rank", "reject"]), default="off", show_default=True)
-@click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True)
+@click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
+              help="Grasp depth rule of the pipeline (corners: the paper's).")
+@click.option("--clearance", default=0.005, show_default=True, type=float,
+              help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m).")
 @click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
 @click.option("--grasp-weights", type=click.Path(dir_okay=False),
               help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
@@ -27,7 +30,7 @@ def run_group() -> None:
 @click.option("--max-failures", default=3, show_default=True, type=click.IntRange(min=1), help="Consecutive failed attempts that stop the loop.")
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write an annotated frame per step.")
 @click.option("--threads", default=1, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
-def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_aware: str, depth_rule: str,
+def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,
             detector_weights: str | None, grasp_weights: str | None, max_attempts: int | None, max_failures: int,
             overlays: bool, threads: int) -> None:
     """Clear one simulated pile with the loop, a line per step; the run folder gets every row and the summary."""
@@ -44,7 +47,8 @@ def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_
         torch.set_num_threads(threads)
     parse_sizes(str(n_objects))
     cfg = SimBenchConfig(sizes=(n_objects,), trials=1, perception=perception, collision_aware=collision_aware, seed=seed,
-                         detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule).validate()
+                         detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
+                         clearance=clearance).validate()
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
     pipe = load_pipeline(cfg.detector_weights, cfg.grasp_weights, cfg.pipeline_config())

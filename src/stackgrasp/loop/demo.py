@@ -28,7 +28,7 @@ from stackgrasp.loop.sequential import LoopConfig, LoopResult, run_cell
 from stackgrasp.pipeline import PipelineConfig, default_weights, load_pipeline, resolve_weights
 from stackgrasp.visualize import save_rgb
 
-__all__ = ["default_max_attempts", "format_step", "resolve_models", "run_demo"]
+__all__ = ["MAX_CLEARANCE", "default_max_attempts", "format_step", "pipeline_config", "resolve_models", "run_demo"]
 
 FALLBACK_GRASP = "cornell-rgd.pt"
 
@@ -48,6 +48,23 @@ def resolve_models(detector: str | PathLike[str] | None, grasp: str | PathLike[s
         notes.append(f"{default_weights('grasp').name} is not trained yet: stage 2 uses {fallback} (a Cornell-trained model)")
         return det, fallback, notes
     return det, resolve_weights(grasp, "grasp"), notes
+
+
+MAX_CLEARANCE = 0.1
+"""Largest ``--clearance`` accepted (metres): beyond it the fingertips stop above most objects."""
+
+
+def pipeline_config(collision_aware: str = "off", depth_rule: str = "corners", clearance: float = 0.005) -> PipelineConfig:
+    """The pipeline settings the demo, ``run sim`` and ``bench sim`` expose, checked (one-line :class:`StackgraspError`).
+
+    ``clearance`` is the corners rule's ``surface_clearance_m`` (metres, in ``[0, MAX_CLEARANCE)``).
+    """
+    if isinstance(clearance, bool) or not isinstance(clearance, (int, float)) or not (0.0 <= clearance < MAX_CLEARANCE):
+        raise StackgraspError(f"--clearance: expected metres in [0, {MAX_CLEARANCE:g}), got {clearance!r}")
+    try:
+        return PipelineConfig(depth_rule=depth_rule, collision_aware=collision_aware, surface_clearance_m=float(clearance)).validate()
+    except StackgraspError as err:
+        raise StackgraspError(f"pipeline settings: {err}") from None
 
 
 def default_max_attempts(n_objects: int) -> int:
@@ -82,8 +99,12 @@ def run_demo(
     grasp_weights: str | PathLike[str] | None = None,
     collision_aware: str = "off",
     echo: Callable[[str], None] = print,
+    depth_rule: str = "corners",
+    clearance: float = 0.005,
 ) -> tuple[LoopResult, Path]:
     """Clear one simulated pile (module docstring); returns the loop's result and the contact sheet's path.
+
+    ``collision_aware``, ``depth_rule``, ``clearance``: the pipeline's settings (:func:`pipeline_config`).
 
     Raises:
         MissingFileError / StackgraspError: missing or mismatched model files, a pile size
@@ -98,10 +119,11 @@ def run_demo(
     out = Path(out_dir) if out_dir is not None else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     if (out / ROWS).exists():
         raise StackgraspError(f"{out}: already holds a run ({ROWS}); choose another --out")
+    pcfg = pipeline_config(collision_aware, depth_rule, clearance)
     det, grasp, notes = resolve_models(detector_weights, grasp_weights)
     for note in notes:
         echo(f"note: {note}")
-    pipe = load_pipeline(det, grasp, PipelineConfig(collision_aware=collision_aware))
+    pipe = load_pipeline(det, grasp, pcfg)
     t0 = time.perf_counter()
     with SimCell.from_pile(n_objects, seed) as cell:
         echo(f"pile of {n_objects} objects (seed {seed}): {', '.join(s.name for s in cell.object_states())}")

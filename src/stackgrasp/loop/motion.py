@@ -13,6 +13,12 @@ approach axis (the third column of the rotation) and ``t`` the grasp position:
   that height to above the place pose, in the place pose's orientation (:func:`carry_waypoints`);
 * place: the cell's place pose above the bin.
 
+Twins. A pose and the same pose turned half a turn about its approach axis (:func:`half_turned`)
+are the same grasp, or the same release, for a parallel-jaw gripper (its two fingers are alike).
+The loop executes whichever of the two turns the tool less (:func:`nearest_twin`): the grasp
+relative to the observation pose it starts from, the place pose relative to the lifted tool and
+to the observation pose it returns to.
+
 Poses are ``(4, 4)`` float64 homogeneous matrices; heights in metres.
 """
 
@@ -23,8 +29,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from stackgrasp.pipeline.frames import check_rigid
+from stackgrasp.robot.motion import rotation_angle
 
-__all__ = ["PickPoses", "carry_waypoints", "lift_pose", "pick_poses", "pre_grasp_pose"]
+__all__ = ["PickPoses", "carry_waypoints", "half_turned", "lift_pose", "nearest_twin", "pick_poses", "pre_grasp_pose"]
 
 
 def pre_grasp_pose(T_base_grasp: np.ndarray, height: float) -> np.ndarray:
@@ -70,3 +77,33 @@ def carry_waypoints(lift: np.ndarray, place: np.ndarray, carry_height: float) ->
         across[2, 3] = carry_height
         out.append(across)
     return out
+
+
+HALF_TURN_Z = np.diag([-1.0, -1.0, 1.0])
+"""A half turn about z."""
+
+
+def half_turned(T: np.ndarray) -> np.ndarray:
+    """The same grasp (or place) pose for a parallel-jaw gripper: turned half a turn about its own approach axis (z).
+
+    Origin and approach stay; the closing direction (y) and x flip: ``R @ diag(-1, -1, 1)``.
+    """
+    P = np.array(T, dtype=np.float64)
+    P[:3, :3] = P[:3, :3] @ HALF_TURN_Z
+    return P
+
+
+def nearest_twin(T: np.ndarray, *references: np.ndarray) -> tuple[np.ndarray, bool]:
+    """``T`` or :func:`half_turned` ``T``, whichever has the smaller largest rotation angle to the ``references``
+    (``(4, 4)`` poses the tool comes from or goes to next; ties: ``T``); and whether it was turned.
+
+    The arm's move time grows with the rotation as well as the distance, and the two poses hold
+    an object the same way, so the loop takes the twin that turns the tool less.
+    """
+    P = np.array(T, dtype=np.float64)
+    Q = half_turned(P)
+
+    def worst(X: np.ndarray) -> float:
+        return max((rotation_angle(np.asarray(r, dtype=np.float64)[:3, :3], X[:3, :3]) for r in references), default=0.0)
+
+    return (Q, True) if worst(Q) < worst(P) - 1e-9 else (P, False)

@@ -18,6 +18,15 @@ objects each covering a corner of the other), the single most visible object is 
 loop does not stop on a pile the truth says is still there. ``OracleGrasps`` then takes as target
 the first object in that order that has validated grasps, keeping the cell's order of its
 grasps (scores 1 down to 0.5 in that order).
+
+Early stop. With the collision-aware choice off the pipeline keeps the cell's order, so the
+executed (best) grasp is the cell's first one: the first successful trial that touched no
+other object, when there is one. ``OracleGrasps`` then asks the cell to stop trying at that
+first clean success (``validated_grasps(body, max_clean=1)``: the same candidates, tried in the
+same order, so the same first grasp) and, should the pipeline drop that grasp (no valid depth),
+asks again for the full list. The best grasp is the full run's either way; the result holds
+fewer of the lower-ranked ones (``n_grasps`` in the rows). With the collision-aware choice on
+(which reorders by the depth image) every candidate is tried.
 """
 
 from __future__ import annotations
@@ -44,7 +53,7 @@ class _Truth(Protocol):
 
 
 class _ValidatingCell(_Truth, Protocol):
-    def validated_grasps(self, body: int) -> np.ndarray: ...
+    def validated_grasps(self, body: int, *, max_clean: int | None = None) -> np.ndarray: ...
 
 
 def _visible(t: Any) -> float:
@@ -93,10 +102,34 @@ def _take_first(det: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
 
 
 class OracleGrasps:
-    """Oracle detections and the target's validated grasps (``cell.validated_grasps``), lifted by the pipeline."""
+    """Oracle detections and the target's validated grasps (``cell.validated_grasps``), lifted by the pipeline.
 
-    def __init__(self, pipeline: GraspPipeline, cell: _ValidatingCell) -> None:
+    ``early_stop``: ask the cell to stop at the first clean success (module docstring); ``None``
+    (default): when the pipeline's ``collision_aware`` is ``off``.
+    """
+
+    def __init__(self, pipeline: GraspPipeline, cell: _ValidatingCell, early_stop: bool | None = None) -> None:
         self.pipeline, self.cell = pipeline, cell
+        self.early_stop = (pipeline.config.collision_aware == "off") if early_stop is None else bool(early_stop)
+        self._lift_ms = 0.0
+
+    def _grasps(self, body: int, depth: np.ndarray, intrinsics: Any, T_base_cam: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, list]:
+        def lift(rects: np.ndarray) -> list:
+            if not len(rects):
+                return []
+            t = time.perf_counter()
+            try:
+                return self.pipeline.lift_grasps(rects, np.linspace(1.0, 0.5, len(rects)), depth, intrinsics, T_base_cam, box)
+            finally:
+                self._lift_ms += 1e3 * (time.perf_counter() - t)
+
+        if self.early_stop:
+            rects = np.asarray(self.cell.validated_grasps(body, max_clean=1), np.float64).reshape(-1, 5)
+            grasps = lift(rects)
+            if not len(rects) or (grasps and np.array_equal(grasps[0].rect_px, rects[0])):
+                return rects, grasps
+        rects = np.asarray(self.cell.validated_grasps(body), np.float64).reshape(-1, 5)
+        return rects, lift(rects)
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: Any, T_base_cam: np.ndarray) -> PipelineResult:
         t0 = time.perf_counter()
@@ -104,21 +137,17 @@ class OracleGrasps:
         times = {"stage1": 0.0, "crop": 0.0, "stage2": 0.0, "depth_3d": 0.0}
         if not bodies:
             return PipelineResult(det, list(self.pipeline.class_names), None, [], {**times, "total": 1e3 * (time.perf_counter() - t0)})
-        k, rects = 0, np.zeros((0, 5))
+        k, rects, grasps = 0, np.zeros((0, 5)), []
+        self._lift_ms = 0.0
         for i, body in enumerate(bodies):
-            rects = np.asarray(self.cell.validated_grasps(body), np.float64).reshape(-1, 5)
+            rects, grasps = self._grasps(body, depth, intrinsics, T_base_cam, det["boxes"][i])
             if len(rects):
                 k = i
                 break
         det = _take_first(det, k)
-        times["stage2"] = 1e3 * (time.perf_counter() - t0)
-        t = time.perf_counter()
-        grasps = []
-        if len(rects):
-            scores = np.linspace(1.0, 0.5, len(rects))
-            grasps = self.pipeline.lift_grasps(rects, scores, depth, intrinsics, T_base_cam, det["boxes"][0])
-        times["depth_3d"] = 1e3 * (time.perf_counter() - t)
         times["total"] = 1e3 * (time.perf_counter() - t0)
+        times["depth_3d"] = self._lift_ms
+        times["stage2"] = times["total"] - self._lift_ms  # the trials of the validated grasps
         return PipelineResult(det, list(self.pipeline.class_names), 0, grasps, times, {"candidates": len(rects), "kept": len(grasps)})
 
 

@@ -49,14 +49,18 @@ class AttemptRecord:
         detections: ``boxes`` (n, 5) px, ``scores``, ``labels``, ``classes`` (names); best first.
         target: ``index``, ``box``, ``score``, ``label``, ``name`` of the chosen object, or ``None``.
         truth: the referee's match of the target (:class:`~stackgrasp.loop.referee.TargetMatch`
-            fields plus ``detection_correct``), ``None`` without a referee.
+            fields plus ``detection_correct``), ``None`` without a referee; ``top_layer`` and
+            ``detection_correct`` are ``None`` where the step was judged on visible boxes only
+            (:mod:`~stackgrasp.loop.sequential`: every step but the first, by default).
         grasp: the executed grasp: ``rank``, ``rect_px``, ``score``, ``T_base_grasp``, ``T_cam_grasp``,
             ``opening_m``, ``depth_m``, ``depth_rule``, ``too_wide``, ``collision``, ``clearance_m``.
         n_grasps: grasps the pipeline kept on the target.
-        moves: per arm target (``observe``, ``pre_grasp``, ``grasp``, ``lift``, ``carry_k``,
-            ``place``, ``retreat``) whether it was reached.
+        moves: per arm target (``observe``, ``pre_grasp``, ``near_grasp`` (the end of the fast
+            part of the descent), ``grasp``, ``lift_start`` (the end of the slow part of the lift),
+            ``lift``, ``carry_k``, ``place``, ``retreat``) whether it was reached.
         refused: the pick move the arm's safety gate refused and why, ``None`` if none was.
-        gripper: ``opened_m``, ``closed_m``; after closing, after the lift and at the place
+        gripper: ``opened_m``, ``closed_m``, ``released_m`` (the opening after the release, as
+            wide as ``opened_m``); after closing, after the lift and at the place
             pose (``_after_close``, ``_after_lift``, ``_at_place``): ``sensor_*`` (the object
             bit), ``width_*_m`` and ``holding_*`` (what the loop decided on).
         placed, knocked_out, held_at_lift: ``[{"body", "name"}]`` from the referee.

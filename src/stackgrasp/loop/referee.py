@@ -8,7 +8,9 @@ Target identity. The pipeline's target box is matched to the labelled objects of
 was detected in (:func:`match_target`): the object whose visible box has the highest rotated
 IoU with it, if that IoU reaches ``min_iou`` (ties: the first label). The *detection* is
 correct (:func:`detection_correct`, Table 5's "top object detection") when that object is top
-layer, of the detected class, and the IoU exceeds 0.5.
+layer, of the detected class, and the IoU exceeds 0.5. Labels may leave ``top_layer`` unknown
+(``None``: visible boxes only, which is all the identity of the target needs); the match then
+has ``top_layer = None`` and the loop records no detection verdict for it.
 
 Outcome of an executed attempt (:func:`judge_attempt`), first rule that applies:
 
@@ -88,12 +90,13 @@ class ObjectStateLike(Protocol):
 
 
 class TruthLabelLike(Protocol):
-    """What the referee reads of :class:`stackgrasp.simulation.labels.ObjectLabel`."""
+    """What the referee reads of :class:`stackgrasp.simulation.labels.ObjectLabel` (or of the visible boxes
+    :class:`stackgrasp.robot.sim.VisibleObject`, whose ``top_layer`` is ``None``)."""
 
     body: int
     name: str
     category: str
-    top_layer: bool
+    top_layer: bool | None
     rbox: np.ndarray | None
 
 
@@ -104,6 +107,10 @@ class Referee(Protocol):
     ``frame_truth`` labels the objects in the last capture; ``touches`` gives the bodies the
     gripper touched per phase name since ``reset_touches``; ``set_phase`` names the phase the
     following physics steps belong to.
+
+    Optional, used by the loop when present: ``frame_boxes()`` (labels of the last capture with
+    the visible boxes only, ``top_layer`` ``None``: cheaper than ``frame_truth``) and
+    ``settle()`` (let the world come to rest before an attempt is judged).
     """
 
     def object_states(self) -> Sequence[ObjectStateLike]: ...
@@ -125,7 +132,7 @@ class TargetMatch:
     name: str | None
     category: str | None
     iou: float
-    top_layer: bool
+    top_layer: bool | None
 
     def to_json(self) -> dict[str, Any]:
         return {"body": self.body, "name": self.name, "category": self.category, "iou": self.iou, "top_layer": self.top_layer}
@@ -146,12 +153,14 @@ def match_target(box: np.ndarray, truth: Sequence[TruthLabelLike], min_iou: floa
     if best < min_iou:
         return TargetMatch(None, None, None, best, False)
     t = labelled[k]
-    return TargetMatch(int(t.body), str(t.name), str(t.category), best, bool(t.top_layer))
+    top = getattr(t, "top_layer", None)
+    return TargetMatch(int(t.body), str(t.name), str(t.category), best, None if top is None else bool(top))
 
 
 def detection_correct(match: TargetMatch, class_name: str, iou_threshold: float = 0.5) -> bool:
-    """Table 5's top-object detection: matched at IoU > ``iou_threshold`` to a top-layer object of class ``class_name``."""
-    return match.body is not None and match.top_layer and match.category == class_name and match.iou > iou_threshold
+    """Table 5's top-object detection: matched at IoU > ``iou_threshold`` to a top-layer object of class ``class_name``
+    (an unknown ``top_layer`` is not one)."""
+    return match.body is not None and match.top_layer is True and match.category == class_name and match.iou > iou_threshold
 
 
 def count_in_workspace(states: Sequence[ObjectStateLike]) -> int:

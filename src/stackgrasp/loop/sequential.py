@@ -8,10 +8,21 @@ One step::
     -> the grasp of rank ``grasp_rank`` (0: the pipeline's best) on the target;
        none: a failed attempt (``no_grasp``), observe again
     -> pre-grasp pose (backed off along the approach), open to the grasp's opening (the pipeline's, clamped to the stroke)
-    -> descend along the approach to the grasp pose, close
-    -> lift straight up (base z) -> carry (up to the carry height, across at it) to the place
-       pose -> open (release)
-    -> back to the observation pose; judge the attempt; log it
+    -> descend along the approach to the grasp pose (fast, the last ``slow_distance`` slow), close
+    -> lift straight up (base z; the first ``slow_distance`` slow) by ``lift_height``, or to the
+       carry height when that is higher -> carry (across at the carry height when the place pose
+       is lower) to the place pose -> open (release) to the opening it came with
+    -> back to the observation pose (first straight up to the carry height when below it);
+       judge the attempt; log it
+
+Speeds: empty transfers at ``speed`` / ``acceleration`` (the cell's limits), the moves that
+carry what the gripper closed on (the lift after its start, the carry) at ``speed`` /
+``carry_acceleration``, the end of the descent and the start of the lift at ``approach_speed`` /
+``approach_acceleration``. Each segment is
+one ``move_to`` (rest to rest, a straight Cartesian line). A grasp pose and the place pose are
+each executed as themselves or turned half a turn about their approach axis, the same for a
+parallel-jaw gripper, whichever turns the tool less (:func:`~stackgrasp.loop.motion.nearest_twin`;
+the row's ``grasp`` says ``half_turned``).
 
 The loop sees only a :class:`~stackgrasp.robot.interfaces.Camera`, an
 :class:`~stackgrasp.robot.interfaces.Arm`, a :class:`~stackgrasp.robot.interfaces.Gripper` and
@@ -23,14 +34,19 @@ attempts, after ``max_consecutive_failures`` failed attempts in a row, or on a
 Outcomes. With a :class:`~stackgrasp.loop.referee.Referee` (the simulated cell) the outcome
 and the erroneous touches come from the simulator's truth (:mod:`stackgrasp.loop.referee`);
 the loop names the phases (``observe``, ``approach``, ``descend``, ``close``, ``lift``,
-``carry``, ``release``, ``retreat``) so contacts are attributed. Without one (a real cell) the
+``carry``, ``release``, ``retreat``, ``settle``) so contacts are attributed. Before judging,
+a referee that can (``settle()``) lets the world come to rest. The target is identified on
+the labels of its frame: the full truth (with the top-layer test, for Table 5's detection
+figure) for the first step, the visible boxes only (``frame_boxes()``, when the referee has
+it) for later ones, whose ``truth`` then has ``top_layer`` and ``detection_correct`` ``None``
+(``truth_every_step`` asks for the full truth at every step). Without one (a real cell) the
 gripper decides (its object bit, or jaws stopped wider than ``held_width``): not holding after closing = ``missed``; holding after closing
 but not after the lift, or not at the place pose = ``slipped``; holding at the place pose =
 ``success``. When the gripper holds nothing after the lift, the carry is skipped.
 
 Motion failures. Pre-grasp not reached: ``blocked`` (nothing closes; the arm retreats). Descent
-stopped short by contact: the gripper closes where it stopped (a force-limited stop, as on the
-real cell) and the row says so in ``moves``. A pick pose the arm's safety gate refuses
+stopped short by contact (its fast or its slow part): the gripper closes where it stopped (a
+force-limited stop, as on the real cell) and the row says so in ``moves``. A pick pose the arm's safety gate refuses
 (:class:`~stackgrasp.robot.limits.LimitError`: outside the workspace box, too tilted) is not
 reached either: refused pre-grasp or grasp poses make the attempt ``blocked`` (the row's
 ``refused`` says which limit); refused lift or carry poses are skipped. Any other
@@ -49,7 +65,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from stackgrasp.loop import referee as R
-from stackgrasp.loop.motion import carry_waypoints, lift_pose, pick_poses
+from stackgrasp.loop.motion import carry_waypoints, lift_pose, nearest_twin, pick_poses, pre_grasp_pose
 from stackgrasp.loop.records import AttemptRecord, summarize
 from stackgrasp.loop.runlog import RunLog
 from stackgrasp.pipeline.frames import check_rigid
@@ -80,11 +96,21 @@ class LoopConfig:
         max_attempts: stop after this many attempts.
         max_consecutive_failures: stop after this many failed attempts in a row.
         pre_grasp_height: back-off of the pre-grasp pose along the approach.
-        lift_height: lift above the grasp pose, base z.
-        carry_height: lowest TCP height (base z) of the transfer to the place pose.
+        lift_height: lift above the grasp pose, base z (at least up to ``carry_height``).
+        carry_height: lowest TCP height (base z) of the transfer to the place pose, and of the
+            retreat before it heads back to the observation pose.
         close_force: gripper force (``None``: the gripper's default).
-        speed, acceleration: transfers (observe, pre-grasp, carry, place, retreat).
-        approach_speed, approach_acceleration: the descent to the grasp pose and the lift.
+        speed, acceleration: empty transfers (observe, pre-grasp, the descent but its end,
+            retreat); ``speed`` also for the lift but its start, the carry and the place move.
+            Defaults: the cell's limits (UR5: 1 m/s, 3 m/s^2).
+        approach_speed, approach_acceleration: the last ``slow_distance`` of the descent to the
+            grasp pose and the first ``slow_distance`` of the lift.
+        carry_acceleration: acceleration of the moves that carry what the gripper closed on (the
+            lift after its slow start, the carry, the place move), at ``speed``: half the empty
+            transfers', so a held object is not shaken harder than it used to be (before the
+            transfers ran at the cell's limits, every transfer used 1.5 m/s^2).
+        slow_distance: metres of the descent (its end) and of the lift (its start) run slowly;
+            at least ``pre_grasp_height`` (or ``lift_height``) makes that whole move slow.
         held_width: the jaws count as holding something when the gripper's object bit says so
             *or* they stopped wider than this (metres). A bit that drops while an object creeps
             in the jaws (the simulated 2F-85 wants the fingers at rest) would otherwise make the
@@ -93,6 +119,8 @@ class LoopConfig:
             exist, the last).
         match_iou: least IoU for the referee to identify the target object.
         detection_iou: IoU above which a target counts as correctly detected (Table 5: 0.5).
+        truth_every_step: ask the referee for the full truth (top-layer test) at every step, not
+            only the first (see the module docstring); the outcomes do not depend on it.
         save_frames: write each capture (colour + 16-bit depth) into the run folder.
         save_overlays: also write an annotated frame per step (detections, target, grasp).
     """
@@ -101,16 +129,19 @@ class LoopConfig:
     max_consecutive_failures: int = 3
     pre_grasp_height: float = 0.08
     lift_height: float = 0.10
-    carry_height: float = 0.25
+    carry_height: float = 0.15
     close_force: float | None = None
-    speed: float = 0.5
-    acceleration: float = 1.5
+    speed: float = 1.0
+    acceleration: float = 3.0
     approach_speed: float = 0.1
     approach_acceleration: float = 0.5
+    carry_acceleration: float = 1.5
+    slow_distance: float = 0.03
     held_width: float = 0.002
     grasp_rank: int = 0
     match_iou: float = 0.25
     detection_iou: float = 0.5
+    truth_every_step: bool = False
     save_frames: bool = True
     save_overlays: bool = False
 
@@ -121,9 +152,12 @@ class LoopConfig:
             raise StackgraspError(
                 f"LoopConfig: max_attempts and max_consecutive_failures must be >= 1, got {self.max_attempts}, {self.max_consecutive_failures}"
             )
-        for name in ("pre_grasp_height", "lift_height", "speed", "acceleration", "approach_speed", "approach_acceleration"):
+        for name in ("pre_grasp_height", "lift_height", "speed", "acceleration", "approach_speed", "approach_acceleration",
+                     "carry_acceleration"):
             if not getattr(self, name) > 0:
                 raise StackgraspError(f"LoopConfig.{name}: must be > 0, got {getattr(self, name)}")
+        if not self.slow_distance >= 0:
+            raise StackgraspError(f"LoopConfig.slow_distance: must be >= 0, got {self.slow_distance}")
         if self.grasp_rank < 0:
             raise StackgraspError(f"LoopConfig.grasp_rank: must be >= 0, got {self.grasp_rank}")
 
@@ -133,8 +167,9 @@ class LoopConfig:
     @classmethod
     def for_cell(cls, motion: Any, **overrides: Any) -> "LoopConfig":
         """The config with a cell's motion settings (e.g. ``SimCellConfig.motion``: the fields of the same
-        names: speeds, accelerations, pre-grasp, lift and carry heights), then ``overrides``."""
-        names = ("speed", "acceleration", "approach_speed", "approach_acceleration", "pre_grasp_height", "lift_height", "carry_height")
+        names: speeds, accelerations, the slow distance, pre-grasp, lift and carry heights), then ``overrides``."""
+        names = ("speed", "acceleration", "approach_speed", "approach_acceleration", "carry_acceleration", "slow_distance",
+                 "pre_grasp_height", "lift_height", "carry_height")
         return cls(**{**{n: getattr(motion, n) for n in names if hasattr(motion, n)}, **overrides})
 
 
@@ -187,9 +222,14 @@ class _Ctx:
         if self.referee is not None:
             self.referee.set_phase(name)
 
-    def move(self, T: np.ndarray, slow: bool = False) -> bool:
+    def move(self, T: np.ndarray, slow: bool = False, holding: bool = False) -> bool:
+        """``slow``: at the approach speed; ``holding``: at ``carry_acceleration``; else a transfer at the full settings."""
         t0 = time.perf_counter()
-        speed, acc = (self.cfg.approach_speed, self.cfg.approach_acceleration) if slow else (self.cfg.speed, self.cfg.acceleration)
+        cfg = self.cfg
+        if slow:
+            speed, acc = cfg.approach_speed, cfg.approach_acceleration
+        else:
+            speed, acc = cfg.speed, (cfg.carry_acceleration if holding else cfg.acceleration)
         try:
             return bool(self.arm.move_to(T, speed, acc))
         finally:
@@ -202,19 +242,21 @@ class _Ctx:
         grip[f"sensor_{when}"], grip[f"width_{when}_m"], grip[f"holding_{when}"] = bit, width, held
         return held
 
-    def pick_move(self, T: np.ndarray, rec: AttemptRecord, name: str, slow: bool = False) -> bool:
+    def pick_move(self, T: np.ndarray, rec: AttemptRecord, name: str, slow: bool = False, holding: bool = False) -> bool:
         """A move of the pick itself: one the safety gate refuses counts as not reached (the row says why)."""
         try:
-            rec.moves[name] = self.move(T, slow)
+            rec.moves[name] = self.move(T, slow, holding)
         except LimitError as err:
             rec.moves[name] = False
             rec.refused = f"{name}: {err}"
         return rec.moves[name]
 
     def retreat(self, moves: dict[str, bool]) -> None:
-        """Straight up from wherever the tool is, then to the observation pose."""
+        """Straight up to the carry height when the tool is below it, then to the observation pose."""
         self.phase("retreat")
-        self.move(lift_pose(self.arm.pose(), self.cfg.lift_height))
+        here = self.arm.pose()
+        if here[2, 3] < self.cfg.carry_height:
+            self.move(lift_pose(here, self.cfg.carry_height - here[2, 3]))
         moves["retreat"] = self.move(self.observation_pose)
 
 
@@ -228,7 +270,19 @@ class _Observation:
     capture_ms: float = 0.0
 
 
-def _observe(ctx: _Ctx, moves: dict[str, bool]) -> _Observation:
+def _frame_labels(ctx: _Ctx, index: int) -> list[Any]:
+    """The referee's labels of the frame just captured: the full truth on the first step (or every step
+    with ``truth_every_step``, or when the referee has no ``frame_boxes``), else the visible boxes only."""
+    ref = ctx.referee
+    if ref is None:
+        return []
+    boxes = getattr(ref, "frame_boxes", None)
+    if index == 0 or ctx.cfg.truth_every_step or not callable(boxes):
+        return list(ref.frame_truth())
+    return list(boxes())
+
+
+def _observe(ctx: _Ctx, moves: dict[str, bool], index: int) -> _Observation:
     ctx.phase("observe")
     moves["observe"] = ctx.move(ctx.observation_pose)
     t0 = time.perf_counter()
@@ -236,7 +290,7 @@ def _observe(ctx: _Ctx, moves: dict[str, bool]) -> _Observation:
     ctx.last_rgb = frame.rgb
     capture_ms = (time.perf_counter() - t0) * 1e3
     T_base_cam = ctx.arm.pose() @ ctx.T_hand_eye
-    truth = list(ctx.referee.frame_truth()) if ctx.referee is not None else []
+    truth = _frame_labels(ctx, index)
     before = list(ctx.referee.object_states()) if ctx.referee is not None else []
     result = ctx.perceive(frame.rgb, frame.depth, frame.intrinsics, T_base_cam)
     return _Observation(frame, T_base_cam, result, truth, before, capture_ms)
@@ -253,13 +307,16 @@ def _describe_target(ctx: _Ctx, obs: _Observation, rec: AttemptRecord) -> R.Targ
     if ctx.referee is None:
         return None
     match = R.match_target(box, obs.truth, ctx.cfg.match_iou)
-    rec.truth = {**match.to_json(), "detection_correct": R.detection_correct(match, name, ctx.cfg.detection_iou)}
+    correct = None if match.body is not None and match.top_layer is None else R.detection_correct(match, name, ctx.cfg.detection_iou)
+    rec.truth = {**match.to_json(), "detection_correct": correct}
     return match
 
 
 def _execute(ctx: _Ctx, grasp: Any, rec: AttemptRecord) -> tuple[Sequence[Any] | None, bool]:
     """The pick's motions; returns (states after the lift or None, holding after closing)."""
-    poses = pick_poses(grasp.T_base_grasp, ctx.place_pose, ctx.cfg.pre_grasp_height, ctx.cfg.lift_height)
+    cfg = ctx.cfg
+    T_grasp, rec.grasp["half_turned"] = nearest_twin(grasp.T_base_grasp, ctx.arm.pose())
+    poses = pick_poses(T_grasp, ctx.place_pose, cfg.pre_grasp_height, cfg.lift_height)
     moves, grip = rec.moves, rec.gripper
     ctx.phase("approach")
     if not ctx.pick_move(poses.pre_grasp, rec, "pre_grasp"):
@@ -267,23 +324,38 @@ def _execute(ctx: _Ctx, grasp: Any, rec: AttemptRecord) -> tuple[Sequence[Any] |
         return None, False
     grip["opened_m"] = float(ctx.gripper.open(min(ctx.gripper.stroke, float(grasp.opening_m))))
     ctx.phase("descend")
-    if not ctx.pick_move(poses.grasp, rec, "grasp", slow=True) and rec.refused:
+    reached = True
+    if cfg.slow_distance < cfg.pre_grasp_height:  # fast down to slow_distance before the grasp pose
+        reached = ctx.pick_move(pre_grasp_pose(poses.grasp, cfg.slow_distance), rec, "near_grasp")
+        if rec.refused:
+            ctx.retreat(moves)
+            return None, False
+    if reached and not ctx.pick_move(poses.grasp, rec, "grasp", slow=True) and rec.refused:
         ctx.retreat(moves)
         return None, False
     ctx.phase("close")
-    grip["closed_m"] = float(ctx.gripper.close(ctx.cfg.close_force))
+    grip["closed_m"] = float(ctx.gripper.close(cfg.close_force))
     holding_close = ctx.holding(grip, "after_close")
     ctx.phase("lift")
-    ctx.pick_move(poses.lift, rec, "lift", slow=True)
+    lift = poses.lift.copy()  # lift_height above the grasp, or up to the carry height when that is higher
+    lift[2, 3] = max(lift[2, 3], cfg.carry_height)
+    if cfg.slow_distance < lift[2, 3] - poses.grasp[2, 3]:  # slowly off the support, then fast
+        start = poses.grasp.copy()  # the grasp's orientation, from where the descent ended
+        start[:3, 3] = ctx.arm.pose()[:3, 3] + [0.0, 0.0, cfg.slow_distance]
+        ctx.pick_move(start, rec, "lift_start", slow=True)
+        ctx.pick_move(lift, rec, "lift", holding=True)
+    else:
+        ctx.pick_move(lift, rec, "lift", slow=True)
     lifted = list(ctx.referee.object_states()) if ctx.referee is not None else None
     if ctx.holding(grip, "after_lift"):
         ctx.phase("carry")
-        for k, T in enumerate(carry_waypoints(poses.lift, poses.place, ctx.cfg.carry_height)):
-            ctx.pick_move(T, rec, f"carry_{k}")
-        ctx.pick_move(poses.place, rec, "place")
+        place = nearest_twin(poses.place, ctx.arm.pose(), ctx.observation_pose)[0]
+        for k, T in enumerate(carry_waypoints(lift, place, cfg.carry_height)):
+            ctx.pick_move(T, rec, f"carry_{k}", holding=True)
+        ctx.pick_move(place, rec, "place", holding=True)
         ctx.holding(grip, "at_place")
     ctx.phase("release")
-    ctx.gripper.open()
+    grip["released_m"] = float(ctx.gripper.open(grip["opened_m"]))  # as wide as it came: the object is free
     ctx.retreat(moves)
     return lifted, holding_close
 
@@ -302,6 +374,10 @@ def _sensor_outcome(rec: AttemptRecord) -> tuple[str, str]:
 def _referee_verdict(ctx: _Ctx, rec: AttemptRecord, obs: _Observation, target: int | None, lifted, holding_close: bool, executed: bool) -> None:
     ref = ctx.referee
     assert ref is not None
+    settle = getattr(ref, "settle", None)
+    if callable(settle):  # a released or pushed object comes to rest before it is judged
+        ctx.phase("settle")
+        settle()
     after = list(ref.object_states())
     verdict = R.judge_attempt(target, obs.before, lifted, after, holding_close)
     if executed:
@@ -322,7 +398,7 @@ def _step(ctx: _Ctx, index: int, attempt: int) -> AttemptRecord:
     t_step = time.perf_counter()
     ctx.motion_s = 0.0
     rec = AttemptRecord(index=index, attempt=None, outcome="nothing_detected", cause="no top object detected")
-    obs = _observe(ctx, rec.moves)
+    obs = _observe(ctx, rec.moves, index)
     res = obs.result
     rec.T_base_cam = _pose_json(obs.T_base_cam)
     rec.detections = res.to_dict()["detections"]

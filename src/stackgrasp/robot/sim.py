@@ -9,11 +9,13 @@ PyBullet client:
   slerped orientation and a trapezoidal speed profile (:mod:`stackgrasp.robot.motion`). It is
   stopped short (returns False) as soon as the constraint pushes harder than ``stop_force``
   or ``stop_torque`` (contact; UR's protective stop), and reports the
-  target reached (True) when, after ``settle_steps``, the tool is within ``reach_tolerance``
-  and ``angle_tolerance_deg`` of it. The tool frame is the package's (z = approach, y =
+  target reached (True) when, after the last set-point and a wait until the tool has arrived
+  (within 1 mm and 0.2 deg, palm slower than 1 cm/s; at most ``settle_steps``), the tool is
+  within ``reach_tolerance`` and ``angle_tolerance_deg`` of it. The tool frame is the package's (z = approach, y =
   closing direction, origin = TCP between the fingertips); :attr:`SimGripper.T_body_tool`
   maps it to the palm's own frame (approach along -z).
-* **Gripper** (:class:`SimParallelGripper`): the two prismatic fingers. ``close(force)`` drives
+* **Gripper** (:class:`SimParallelGripper`): the two prismatic fingers. ``open(width)`` drives
+  them apart until the opening is within 1 mm of ``width`` (or stops changing); ``close(force)`` drives
   them shut with ``force`` newtons per jaw (2F-85: 20..235 N) until the opening stops changing;
   ``holding()`` is the 2F-85's object-detected bit: the last command was a close, the opening
   is not changing and the jaws stopped more than ``holding_min_width`` apart. Nothing is glued: a held object is carried
@@ -32,7 +34,15 @@ PyBullet client:
   :meth:`SimCell.object_states`, :meth:`SimCell.frame_truth` (the labels of the last capture),
   touch recording in every physics step the cell takes (gripper links against object bodies,
   under the current phase name) and :meth:`SimCell.validated_grasps` (grasps tried by the
-  simulated gripper, :func:`stackgrasp.simulation.grasps.label_grasps`).
+  simulated gripper, :func:`stackgrasp.simulation.grasps.label_grasps`). Cheaper views for the
+  referee: :meth:`SimCell.frame_boxes` (the visible boxes of the last capture, without the
+  alone renders of the top-layer test) and :meth:`SimCell.settle` (step until the objects rest).
+* **Settled objects leave**: right before each capture, objects at rest in the bin or on the
+  floor are removed from the physics world (``SimCellConfig.remove_settled``); they can no
+  longer matter, yet resting bodies in contact cost solver time in every step.
+  :meth:`SimCell.object_states` keeps reporting them as they were when they left (in the bin:
+  placed). Nothing about the objects still in play changes: the solver settings (150
+  iterations), the gripper and a held object's physics are the same.
 
 The observation pose puts the camera exactly where the training data's camera was
 (``top_down_pose(camera_height)``): ``T_base_hand = top_down_pose(h) @ inv(T_hand_eye)``, so
@@ -50,16 +60,16 @@ import numpy as np
 from stackgrasp.errors import StackgraspError
 from stackgrasp.robot.interfaces import Arm, Camera, CameraFrame, Gripper, RobotError
 from stackgrasp.robot.limits import LimitedArm, MotionLimits
-from stackgrasp.robot.motion import as_rigid_pose, interpolate_pose, pose_error, trapezoid_profile
+from stackgrasp.robot.motion import as_rigid_pose, pose_error, slerp, trapezoid_profile
 from stackgrasp.simulation.bullet import import_pybullet
 from stackgrasp.simulation.camera import CameraIntrinsics, LightSettings, SimCamera, add_depth_noise, top_down_pose
 from stackgrasp.simulation.dataset import RenderConfig
-from stackgrasp.simulation.grasps import GraspConfig, label_grasps
+from stackgrasp.simulation.grasps import GraspConfig, GraspLabel, label_grasps, sample_grasp_candidates
 from stackgrasp.simulation.gripper import GripperConfig, SimGripper
 from stackgrasp.simulation.labels import ObjectLabel, label_objects
-from stackgrasp.simulation.meshes import rpy_to_matrix
+from stackgrasp.simulation.meshes import matrix_to_quaternion, quaternion_to_matrix, rpy_to_matrix
 from stackgrasp.simulation.objects import CATALOGUE
-from stackgrasp.simulation.scene import PileWorld, SceneConfig, make_scene
+from stackgrasp.simulation.scene import PileWorld, SceneConfig, SceneObject, make_scene
 
 __all__ = [
     "ArmTracking",
@@ -73,6 +83,7 @@ __all__ = [
     "SimCellConfig",
     "SimEyeInHandCamera",
     "SimParallelGripper",
+    "VisibleObject",
 ]
 
 _HIDE_AT = (0.0, -20.0, 20.0)
@@ -80,6 +91,8 @@ _HIDE_AT = (0.0, -20.0, 20.0)
 _PARK_AT = (-20.0, 0.0, 20.0)
 """Where the cell's gripper waits while validated grasps are tried (away from the trial gripper)."""
 _AT_REST = 0.005  # m/s: jaws whose opening changes slower than this have stopped
+_AT_TARGET = 0.001  # m: an opening this close to the commanded one has reached it
+_OFF_TABLE_Z = -0.3  # m: an object whose centre rests this far below the table top lies on the floor (0.75 m down)
 
 
 # --------------------------------------------------------------------------------------
@@ -122,7 +135,12 @@ class ArmTracking:
             a light object aside takes less, so the move goes on (an erroneous touch).
         rotation_radius: metres of path per radian of rotation (see :mod:`stackgrasp.robot.motion`):
             a pure rotation turns at ``speed / rotation_radius`` rad/s at most.
-        settle_steps: physics steps after the last set-point before the final check.
+        settle_steps: most physics steps after the last set-point before the final check (and
+            the steps a protective stop waits).
+        settle_tolerance, settle_angle_deg, settle_speed: the wait after the last set-point ends
+            early, after the first step in which the tool is within ``settle_tolerance`` metres
+            and ``settle_angle_deg`` of the target and its palm moves slower than
+            ``settle_speed`` m/s (it has arrived; waiting longer changes nothing but time).
     """
 
     reach_tolerance: float = 0.005
@@ -131,29 +149,49 @@ class ArmTracking:
     stop_torque: float = 10.0
     rotation_radius: float = 0.25
     settle_steps: int = 12
+    settle_tolerance: float = 0.001
+    settle_angle_deg: float = 0.2
+    settle_speed: float = 0.01
 
 
 @dataclass(frozen=True)
 class MotionConfig:
     """Speeds (m/s), accelerations (m/s^2) and heights (m) of the pick-and-place cycle, for the loop.
 
+    The cell's real limits (UR5-like, :class:`~stackgrasp.robot.limits.MotionLimits`: 1 m/s,
+    3 m/s^2) for free-space transfers; only the last ``slow_distance`` of the descent onto the
+    grasp and the first ``slow_distance`` of the lift run at the slow approach speed and
+    acceleration (0.1 m/s, 0.5 m/s^2: where the fingers meet the pile and lift the object off
+    it, as gently as the whole descent and lift used to be).
+
     Attributes:
-        speed, acceleration: transfers (observation pose, pre-grasp, carry, place).
-        approach_speed, approach_acceleration: the descent along the approach and the lift.
+        speed, acceleration: empty transfers (observation pose, pre-grasp, the first part of the
+            descent, retreat); ``speed`` also for the rest of the lift, the carry and the place move.
+        approach_speed, approach_acceleration: the last ``slow_distance`` of the descent along
+            the approach, and the first ``slow_distance`` of the lift.
+        carry_acceleration: the moves with what the gripper closed on (the rest of the lift, the
+            carry to the place pose), at ``speed``: a held object is not shaken harder than by the
+            1.5 m/s^2 every transfer used before.
+        slow_distance: how much of the descent (its end) and of the lift (its start) is slow.
         pre_grasp_height: the pre-grasp pose is this far back from the grasp along its approach axis.
-        lift_height: straight up after closing, before the transfer.
-        carry_height: lowest TCP height (world z) of the transfer to the bin.
-        release_wait: simulated time (s) to wait after opening above the bin.
+        lift_height: straight up after closing, before the transfer (the loop lifts at least to ``carry_height``).
+        carry_height: lowest TCP height (world z) of the transfer to the bin, and of the retreat
+            before it heads back to the observation pose: 7 cm above the bin's 8 cm rim (the place
+            pose, 0.20 m, is higher still, so the transfer rises towards the bin).
+        release_wait: the most simulated time (s) the referee waits for the objects to come to
+            rest after an attempt (:meth:`SimCell.settle`).
     """
 
-    speed: float = 0.5
-    acceleration: float = 1.5
+    speed: float = 1.0
+    acceleration: float = 3.0
     approach_speed: float = 0.1
     approach_acceleration: float = 0.5
+    carry_acceleration: float = 1.5
+    slow_distance: float = 0.03
     pre_grasp_height: float = 0.08
     lift_height: float = 0.10
-    carry_height: float = 0.25
-    release_wait: float = 0.6
+    carry_height: float = 0.15
+    release_wait: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -192,6 +230,10 @@ class SimCellConfig:
             (``alone=False``), so grasps whose fingers hit neighbours fail.
         holding_min_width: the gripper reports an object when its fingers stop wider than this (m).
         max_grip_force: highest ``close`` force accepted (N; 2F-85: 235).
+        remove_settled: before each capture, objects at rest in the bin or on the floor (knocked
+            off the table) leave the physics world (:meth:`SimCell.object_states` keeps reporting
+            them as they were then): they can never matter again, and resting bodies in contact
+            cost solver time in every step.
     """
 
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -205,6 +247,7 @@ class SimCellConfig:
     oracle_grasps: GraspConfig = field(default_factory=lambda: GraspConfig(alone=False))
     holding_min_width: float = 0.002
     max_grip_force: float = 235.0
+    remove_settled: bool = True
 
 
 @dataclass(frozen=True)
@@ -225,6 +268,24 @@ class ObjectState:
     in_workspace: bool
     in_bin: bool
     held: bool
+
+
+@dataclass(frozen=True)
+class VisibleObject:
+    """An object as the last capture shows it, without the top-layer test (referee only; :meth:`SimCell.frame_boxes`).
+
+    ``rbox`` ``(5,)`` px: the minimum-area rectangle of its visible mask, exactly as
+    :class:`~stackgrasp.simulation.labels.ObjectLabel` has it (``None`` under
+    ``min_label_pixels``); ``top_layer`` is ``None``: unknown (it needs the alone renders of
+    :meth:`SimCell.frame_truth`).
+    """
+
+    body: int
+    name: str
+    category: str
+    visible_pixels: int
+    rbox: np.ndarray | None
+    top_layer: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -372,23 +433,55 @@ class SimArm(Arm):
         dist, angle = pose_error(start, T)
         length = max(dist, angle * tr.rotation_radius)
         path = trapezoid_profile(length, speed, acceleration, physics.dt) / length if length > 1e-9 else np.ones(1)
+        setpoint_at = _Interpolation(start, T)
         steps0 = physics.steps
         self.moves += 1
         try:
             for u in path:
-                setpoint = interpolate_pose(start, T, float(u)) if u < 1.0 else T
-                self._command(setpoint)
+                self._command(setpoint_at(float(u)))
                 physics.step()
                 force, torque = physics.gripper.constraint_load()
                 if force > tr.stop_force or torque > tr.stop_torque:  # blocked: protective stop where it is
                     self._command(self.pose())
                     physics.step(tr.settle_steps)
                     return False
-            physics.step(tr.settle_steps)
+            self._settle(T)
             d, a = pose_error(self.pose(), T)
             return d <= tr.reach_tolerance and a <= math.radians(tr.angle_tolerance_deg)
         finally:
             self.last_move_steps = physics.steps - steps0
+
+    def _settle(self, T: np.ndarray) -> None:
+        """Step after the last set-point until the tool has arrived (:class:`ArmTracking`), at most ``settle_steps``."""
+        pb = import_pybullet()
+
+        tr, physics = self.tracking, self._physics
+        g = physics.gripper
+        for _ in range(tr.settle_steps):
+            physics.step()
+            d, a = pose_error(self.pose(), T)
+            if d <= tr.settle_tolerance and a <= math.radians(tr.settle_angle_deg):
+                v = pb.getBaseVelocity(g.body, physicsClientId=g.client)[0]
+                if math.sqrt(sum(c * c for c in v)) <= tr.settle_speed:
+                    return
+
+
+class _Interpolation:
+    """:func:`~stackgrasp.robot.motion.interpolate_pose` from ``T0`` to ``T1`` with both quaternions computed once
+    (the same numbers, without two matrix-to-quaternion conversions per physics step); ``u = 1`` gives ``T1`` itself."""
+
+    def __init__(self, T0: np.ndarray, T1: np.ndarray) -> None:
+        self.T0, self.T1 = T0, T1
+        self.q0 = np.array(matrix_to_quaternion(T0[:3, :3]))
+        self.q1 = np.array(matrix_to_quaternion(T1[:3, :3]))
+
+    def __call__(self, u: float) -> np.ndarray:
+        if u >= 1.0:
+            return self.T1
+        T = np.eye(4)
+        T[:3, 3] = (1.0 - u) * self.T0[:3, 3] + u * self.T1[:3, 3]
+        T[:3, :3] = quaternion_to_matrix(tuple(slerp(self.q0, self.q1, u)))
+        return T
 
 
 class SimParallelGripper(Gripper):
@@ -421,7 +514,7 @@ class SimParallelGripper(Gripper):
             raise RobotError(f"gripper open: width must be a finite number >= 0 metres, got {width!r}")
         self._closed = False
         self._set_drive(min(w, self.stroke), self._open_force)
-        self._wait_for_fingers()
+        self._wait_for_fingers(target=min(w, self.stroke))
         return self.width()
 
     def close(self, force: float | None = None) -> float:
@@ -445,12 +538,18 @@ class SimParallelGripper(Gripper):
         self._drive = (opening, force)
         self._physics.gripper.drive_fingers(opening, force)
 
-    def _wait_for_fingers(self) -> None:
-        """Step until the opening stops changing (at least 18 steps), or the time a full stroke takes plus 0.2 s."""
+    def _wait_for_fingers(self, target: float | None = None) -> None:
+        """Step until the opening stops changing (at least 18 steps), or the time a full stroke takes plus 0.2 s.
+
+        With a ``target`` opening (``open``): also done, checked before stepping and then every
+        6 steps, as soon as the opening is within ``_AT_TARGET`` of it (the 2F-85's position reached).
+        """
         physics, g = self._physics, self._physics.gripper
         limit = int(math.ceil((self.stroke / (2 * g.config.finger_speed) + 0.2) / physics.dt))
         done = 0
         while done < limit:
+            if target is not None and abs(g.width() - target) <= _AT_TARGET:
+                break
             physics.step(6)
             done += 6
             if done >= 18 and abs(g.opening_rate()) < _AT_REST:
@@ -468,9 +567,11 @@ class SimEyeInHandCamera(Camera):
         render: RenderConfig,
         rng: np.random.Generator,
         on_capture: Callable[[SimCapture], None] | None = None,
+        before_capture: Callable[[], None] | None = None,
     ) -> None:
         self._physics = physics
         self._on_capture = on_capture
+        self._before_capture = before_capture
         self._arm = arm
         self.T_hand_eye = as_rigid_pose(T_hand_eye, "T_hand_eye")
         self.render_config = render
@@ -484,6 +585,8 @@ class SimEyeInHandCamera(Camera):
         return self._intrinsics
 
     def capture(self) -> CameraFrame:
+        if self._before_capture is not None:
+            self._before_capture()
         physics = self._physics
         rcfg = self.render_config
         T_base_cam = self._arm.pose() @ self.T_hand_eye
@@ -547,10 +650,16 @@ class SimCell:
         self.arm = LimitedArm(self.raw_arm, cfg.limits)
         self.gripper = SimParallelGripper(self._physics, cfg.holding_min_width, cfg.max_grip_force)
         cam_rng = np.random.default_rng(np.random.SeedSequence(entropy=self.seed, spawn_key=(1,)))
+        self._objects = list(world.objects)  # every object of the pile, in instance-id order, removed ones included
+        self._removed: dict[int, ObjectState] = {}  # body -> its state when it left the physics world
         self._truth: list[ObjectLabel] | None = None  # labels of the last capture, once asked for
+        self._boxes: list[VisibleObject] | None = None  # visible boxes of the last capture, once asked for
         self._capture_state: int | None = None  # PyBullet state id of the world at the last capture
         self._capture_supports: dict[int, set[int]] = {}  # and its support graph
-        self.camera = SimEyeInHandCamera(self._physics, self.arm, self.T_hand_eye, cfg.render, cam_rng, on_capture=self._keep_capture_state)
+        self.camera = SimEyeInHandCamera(
+            self._physics, self.arm, self.T_hand_eye, cfg.render, cam_rng, on_capture=self._keep_capture_state,
+            before_capture=self._remove_settled if cfg.remove_settled else None,
+        )
 
     @classmethod
     def from_pile(cls, n_objects: int, seed: int, config: SimCellConfig | None = None) -> "SimCell":
@@ -600,6 +709,30 @@ class SimCell:
         """Let ``seconds`` of simulated time pass (touches recorded), e.g. for a released object to land."""
         self._physics.step(max(0, int(round(seconds / self._physics.dt))))
 
+    def settle(self, max_time: float | None = None, check_every: int = 6) -> bool:
+        """Step until every object in the physics world is at rest, at most ``max_time`` seconds of simulated time.
+
+        At rest: linear speed at most the scene's ``rest_speed`` (0.01 m/s) and angular speed at
+        most ``20 * rest_speed`` rad/s (:meth:`PileWorld.at_rest`), checked before stepping and
+        then every ``check_every`` steps. ``max_time`` defaults to ``config.motion.release_wait``.
+        Touches are recorded under the current phase. Returns whether everything came to rest.
+        """
+        limit = self.config.motion.release_wait if max_time is None else float(max_time)
+        steps = max(0, int(round(limit / self._physics.dt)))
+        done = 0
+        while not self.world.at_rest():
+            if done >= steps:
+                return False
+            n = min(check_every, steps - done)
+            self._physics.step(n)
+            done += n
+        return True
+
+    @property
+    def removed(self) -> dict[int, ObjectState]:
+        """Objects taken out of the physics world (``remove_settled``): body -> their state then."""
+        return dict(self._removed)
+
     # -- touches ---------------------------------------------------------------------------
     def set_phase(self, name: str) -> None:
         """Name the phase under which the following steps record gripper-object contacts."""
@@ -617,19 +750,45 @@ class SimCell:
 
     # -- ground truth --------------------------------------------------------------------------
     def object_states(self) -> list[ObjectState]:
-        """Ground truth of every object, in ``world.objects`` order (instance ids 1..n)."""
+        """Ground truth of every object of the pile, in instance-id order (1..n): those still in the
+        physics world as they are now, those removed (``remove_settled``) as they were then."""
+        supports = self.world.supports()
+        return [self._removed.get(o.body) or self._state(k, o, supports) for k, o in enumerate(self._objects)]
+
+    def _state(self, k: int, o: SceneObject, supports: dict[int, set[int]]) -> ObjectState:
+        """The :class:`ObjectState` of object ``o`` (instance id ``k + 1``) now, with the support graph ``supports``."""
         world, g = self.world, self._physics.gripper
-        supports = world.supports()
         b = self.config.bin
-        half = np.asarray(b.inner_size) / 2
-        out = []
-        for k, o in enumerate(world.objects):
-            p = world.pose(o)[0]
-            in_bin = bool(np.all(np.abs(p[:2] - b.centre) <= half) and p[2] < b.wall_height)
-            left, right = g.finger_contacts(o.body)
-            held = bool(left and right and not (supports.get(o.body, set()) - {g.body}))
-            out.append(ObjectState(o.body, k + 1, o.spec.name, o.spec.category, p, bool(world.in_workspace(o)), in_bin, held))
-        return out
+        p = world.pose(o)[0]
+        in_bin = bool(np.all(np.abs(p[:2] - b.centre) <= np.asarray(b.inner_size) / 2) and p[2] < b.wall_height)
+        left, right = g.finger_contacts(o.body)
+        held = bool(left and right and not (supports.get(o.body, set()) - {g.body}))
+        return ObjectState(o.body, k + 1, o.spec.name, o.spec.category, p, bool(world.in_workspace(o)), in_bin, held)
+
+    def _remove_settled(self) -> None:
+        """Camera hook, before a render: objects at rest in the bin or on the floor leave the physics world.
+
+        Their state is kept for :meth:`object_states`. Only here, right before a capture, so no
+        saved state that is restored later (the capture's, for :meth:`frame_truth`) predates a removal.
+        """
+        pb = import_pybullet()
+
+        world = self.world
+        v_lin = world.config.rest_speed
+        supports = None
+        for k, o in enumerate(self._objects):
+            if o.body in self._removed:
+                continue
+            lin, ang = pb.getBaseVelocity(o.body, physicsClientId=world.client)
+            if np.linalg.norm(lin) > v_lin or np.linalg.norm(ang) > 20 * v_lin:
+                continue
+            if supports is None:
+                supports = world.supports()
+            st = self._state(k, o, supports)
+            on_floor = st.position[2] < _OFF_TABLE_Z
+            if (st.in_bin or on_floor) and not st.held and not any(self._physics.gripper.finger_contacts(o.body)):
+                self._removed[o.body] = st
+                world.remove_object(o)
 
     @property
     def last_capture(self) -> SimCapture | None:
@@ -669,7 +828,27 @@ class SimCell:
         self._truth = labels
         return labels
 
-    def validated_grasps(self, body: int, *, rng: np.random.Generator | None = None) -> np.ndarray:
+    def frame_boxes(self) -> list[VisibleObject]:
+        """The objects of the last capture with their visible boxes only (:class:`VisibleObject`; ``top_layer`` unknown).
+
+        The boxes are those of :meth:`frame_truth` (the same mask, the same fit), without its
+        alone renders: enough to tell which object a detected box lies on. Cached per capture.
+        """
+        from stackgrasp.geometry import fit_rbox
+
+        cap = self._require_capture("frame_boxes")
+        if self._boxes is None:
+            min_px = self.config.render.min_label_pixels
+            out = []
+            for o in self.world.objects:  # the objects at capture: removals happen only right before one
+                mask = cap.seg == o.body
+                n = int(np.count_nonzero(mask))
+                rbox = np.asarray(fit_rbox(mask), dtype=np.float64) if n >= min_px else None
+                out.append(VisibleObject(o.body, o.spec.name, o.spec.category, n, rbox))
+            self._boxes = out
+        return list(self._boxes)
+
+    def validated_grasps(self, body: int, *, rng: np.random.Generator | None = None, max_clean: int | None = None) -> np.ndarray:
         """Grasp rectangles ``(k, 5)`` (px of the last capture) on object ``body`` that the simulated gripper lifted.
 
         Candidates are drawn on the object's visible mask of the last capture (any object with
@@ -680,6 +859,12 @@ class SimCell:
         first, then the rest, each group in the order tried. Afterwards every body's state, the arm's
         set-point and the finger drive are exactly as before; no touches are recorded.
         ``rng`` defaults to one derived from the cell's seed, the capture index and ``body``.
+
+        ``max_clean``: stop trying once this many successful grasps touched no other object
+        (in-pile trials, ``oracle_grasps.alone = False``, only; ignored otherwise). The
+        candidates are drawn before any is tried, so the ones tried are the first ones of the
+        full run, with the same outcomes: the first ``max_clean`` rows are exactly the full
+        run's first ``max_clean`` rows (with ``max_clean = 1``, its best grasp).
         """
         pb = import_pybullet()
 
@@ -690,6 +875,8 @@ class SimCell:
         if label.rbox is None:
             return np.zeros((0, 5))
         gcfg = replace(self.config.oracle_grasps, gripper=self.config.gripper)
+        if max_clean is not None and (isinstance(max_clean, bool) or int(max_clean) < 1):
+            raise StackgraspError(f"validated_grasps: max_clean must be a whole number >= 1 (or None), got {max_clean!r}")
         if rng is None:
             rng = np.random.default_rng(np.random.SeedSequence(entropy=self.seed, spawn_key=(2, cap.index, int(body))))
         cid = self.world.client
@@ -699,7 +886,10 @@ class SimCell:
             park = np.eye(4)
             park[:3, 3] = _PARK_AT
             g.teleport_tool(park, g.width())
-            results = label_grasps(self.world, cap.camera, cap.seg, cap.clean_depth, [replace(label, top_layer=True)], rng, gcfg)
+            if max_clean is None or gcfg.alone:
+                results = label_grasps(self.world, cap.camera, cap.seg, cap.clean_depth, [replace(label, top_layer=True)], rng, gcfg)
+            else:
+                results = _grasps_in_pile(self.world, cap, body, rng, gcfg, int(max_clean))
         finally:
             pb.restoreState(stateId=saved, physicsClientId=cid)
             pb.removeState(saved, physicsClientId=cid)
@@ -725,6 +915,42 @@ class SimCell:
         self._capture_state = pb.saveState(physicsClientId=cid)
         self._capture_supports = self.world.supports()
         self._truth = None
+        self._boxes = None
+
+
+def _grasps_in_pile(world: PileWorld, cap: SimCapture, body: int, rng: np.random.Generator, gcfg: GraspConfig, max_clean: int) -> list:
+    """:func:`~stackgrasp.simulation.grasps.label_grasps` for one object in the pile (``alone = False``), step by step
+    the same (candidates drawn first, the state restored before each trial), stopping after ``max_clean`` clean successes.
+
+    Returns :class:`~stackgrasp.simulation.grasps.GraspLabel` rows in the order tried; the world is
+    left in the saved state it started from.
+    """
+    pb = import_pybullet()
+
+    cid = world.client
+    gripper = SimGripper(cid, gcfg.gripper)
+    state = pb.saveState(physicsClientId=cid)
+    instance = next(k + 1 for k, o in enumerate(world.objects) if o.body == body)
+    results: list[GraspLabel] = []
+    world.step(1)  # as label_grasps does (its support graph), undone at once: the trials start from the same solver state
+    pb.restoreState(stateId=state, physicsClientId=cid)
+    try:
+        pb.restoreState(stateId=state, physicsClientId=cid)
+        cands = sample_grasp_candidates(cap.seg == body, cap.clean_depth, cap.camera, rng, gcfg.trials_per_object, gcfg)
+        clean = 0
+        for cand in cands:
+            pb.restoreState(stateId=state, physicsClientId=cid)
+            res = gripper.try_grasp(world, body, cand.tcp, cand.yaw, cand.opening, ignore=None)
+            results.append(GraspLabel(instance, cand.rect, res.success, res.outcome, res.touched_others, res.target_shift))
+            clean += res.success and not res.touched_others
+            if clean >= max_clean:
+                break
+    finally:
+        pb.restoreState(stateId=state, physicsClientId=cid)
+        gripper.park()
+        pb.removeState(state, physicsClientId=cid)
+        pb.removeBody(gripper.body, physicsClientId=cid)
+    return results
 
 
 # --------------------------------------------------------------------------------------

@@ -316,7 +316,10 @@ class SimGripper:
         return T
 
     def _body_pose_for_tool(self, T_world_tool: np.ndarray) -> tuple[list[float], tuple[float, float, float, float]]:
-        T = np.asarray(T_world_tool, dtype=np.float64) @ np.linalg.inv(self.T_body_tool)
+        T_tool_body = getattr(self, "_T_tool_body", None)
+        if T_tool_body is None:  # fixed: computed once (it is inverted for every set-point of a move)
+            T_tool_body = self._T_tool_body = np.linalg.inv(self.T_body_tool)
+        T = np.asarray(T_world_tool, dtype=np.float64) @ T_tool_body
         return T[:3, 3].tolist(), matrix_to_quaternion(T[:3, :3])
 
     def tool_pose(self) -> np.ndarray:
