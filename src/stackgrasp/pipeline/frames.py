@@ -29,6 +29,7 @@ from typing import Protocol
 import numpy as np
 
 from stackgrasp.errors import StackgraspError
+from stackgrasp.utils.poses import check_rigid
 
 __all__ = ["Pinhole", "check_rigid", "closing_direction_cam", "grasp_poses", "metres_per_pixel"]
 
@@ -40,35 +41,6 @@ class Pinhole(Protocol):
     fy: float
     cx: float
     cy: float
-
-
-def check_rigid(T: object, name: str, tol: float = 1e-4) -> np.ndarray:
-    """``T`` as a float64 ``(4, 4)`` rigid transform, or a one-line :class:`StackgraspError`.
-
-    Refused: not 4x4, non-finite entries, a rotation block with ``max |R^T R - I| > tol``
-    (scaled, sheared or singular), ``det R`` not ``+1`` within ``tol`` (a mirror), a last row
-    other than ``0 0 0 1``. ``name`` says which matrix (e.g. a file name) in the message.
-    """
-    try:
-        M = np.asarray(T, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise StackgraspError(f"{name}: expected a 4x4 numeric matrix") from None
-    if M.shape != (4, 4):
-        raise StackgraspError(f"{name}: expected a 4x4 rigid transform, got shape {M.shape}")
-    if not np.all(np.isfinite(M)):
-        raise StackgraspError(f"{name}: the pose matrix has non-finite entries")
-    if np.max(np.abs(M[3] - [0.0, 0.0, 0.0, 1.0])) > tol:
-        raise StackgraspError(f"{name}: the last row must be 0 0 0 1, got {M[3].tolist()}")
-    R = M[:3, :3]
-    det = float(np.linalg.det(R))
-    if abs(det) < tol:
-        raise StackgraspError(f"{name}: the rotation block is singular (det {det:.3g}): not a rigid transform")
-    err = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    if err > tol:
-        raise StackgraspError(f"{name}: the rotation block is not orthonormal (max |R^T R - I| = {err:.3g} > {tol:g})")
-    if abs(det - 1.0) > tol:
-        raise StackgraspError(f"{name}: the rotation block has det {det:.3g}, expected +1 (a mirror is not a pose)")
-    return M
 
 
 def metres_per_pixel(theta_deg: np.ndarray, z: np.ndarray, intr: Pinhole) -> np.ndarray:

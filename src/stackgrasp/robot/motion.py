@@ -25,6 +25,7 @@ import math
 import numpy as np
 
 from stackgrasp.robot.interfaces import RobotError
+from stackgrasp.utils.poses import check_rigid
 from stackgrasp.simulation.meshes import matrix_to_quaternion, quaternion_to_matrix
 
 __all__ = ["as_rigid_pose", "interpolate_pose", "pose_error", "rotation_angle", "slerp", "trapezoid_profile"]
@@ -39,21 +40,7 @@ def as_rigid_pose(T: np.ndarray, name: str = "pose") -> np.ndarray:
     Rigid: last row ``[0, 0, 0, 1]``, rotation block orthonormal with determinant +1
     (within :data:`RIGID_TOLERANCE`).
     """
-    try:
-        M = np.array(T, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise RobotError(f"{name}: expected a 4x4 pose matrix, got {type(T).__name__}") from None
-    if M.shape != (4, 4):
-        raise RobotError(f"{name}: expected a 4x4 pose matrix, got shape {M.shape}")
-    if not np.all(np.isfinite(M)):
-        raise RobotError(f"{name}: the pose has non-finite entries")
-    if np.abs(M[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOLERANCE:
-        raise RobotError(f"{name}: the last row must be [0, 0, 0, 1], got {M[3].tolist()}")
-    R = M[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > RIGID_TOLERANCE or abs(float(np.linalg.det(R)) - 1.0) > RIGID_TOLERANCE:
-        raise RobotError(f"{name}: the rotation part is not a rotation (|R^T R - I| = {err:.2e}, det = {np.linalg.det(R):.6f})")
-    return M
+    return check_rigid(T, name, RIGID_TOLERANCE, error=RobotError)
 
 
 def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
