@@ -28,7 +28,6 @@ from typing import Protocol
 
 import numpy as np
 
-from stackgrasp.errors import StackgraspError
 from stackgrasp.utils.poses import check_rigid
 
 __all__ = ["Pinhole", "check_rigid", "closing_direction_cam", "grasp_poses", "metres_per_pixel"]
