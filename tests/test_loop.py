@@ -683,3 +683,70 @@ def test_oracle_grasps_stop_early_only_where_the_best_grasp_stays_the_same(first
     assert cell.calls == calls and res.target == 0
     assert res.grasps[0].rect_px[0] == best_x
     assert set(res.timings_ms) >= {"stage2", "depth_3d", "total"}
+
+
+# -- failed grasps are not repeated -------------------------------------------------------------
+def _yaw_pose(yaw_deg: float, t) -> np.ndarray:
+    a = np.radians(yaw_deg)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    return pose(Rz @ DOWN, t)
+
+
+def test_repeats_failed_by_distance_and_closing_direction_modulo_half_a_turn():
+    from stackgrasp.loop.sequential import repeats_failed
+
+    F = [_yaw_pose(0.0, [0.1, 0.0, 0.02])]
+    assert repeats_failed(_yaw_pose(0.0, [0.1, 0.0, 0.02]), F, 0.015, 20.0)
+    assert repeats_failed(_yaw_pose(19.0, [0.11, 0.0, 0.02]), F, 0.015, 20.0)
+    assert repeats_failed(_yaw_pose(175.0, [0.1, 0.01, 0.02]), F, 0.015, 20.0)  # the twin: the same grasp
+    assert not repeats_failed(_yaw_pose(25.0, [0.1, 0.0, 0.02]), F, 0.015, 20.0)
+    assert not repeats_failed(_yaw_pose(90.0, [0.1, 0.0, 0.02]), F, 0.015, 20.0)
+    assert not repeats_failed(_yaw_pose(0.0, [0.1, 0.016, 0.02]), F, 0.015, 20.0)
+    assert not repeats_failed(_yaw_pose(0.0, [0.1, 0.0, 0.02]), [], 0.015, 20.0)
+
+
+def test_choose_grasp_passes_over_repeats_and_falls_back_to_the_rank():
+    from stackgrasp.loop.sequential import choose_grasp
+
+    g = [SimpleNamespace(T_base_grasp=_yaw_pose(a, [x, 0.0, 0.02])) for a, x in ((0, 0.1), (5, 0.105), (90, 0.1), (0, 0.2))]
+    failed = [g[0].T_base_grasp]
+    assert choose_grasp(g, 0, [], 0.015, 20.0) == (0, 0)
+    assert choose_grasp(g, 0, failed, 0.015, 20.0) == (2, 2)
+    assert choose_grasp(g, 3, failed, 0.015, 20.0) == (3, 0)
+    assert choose_grasp(g, 9, failed, 0.015, 20.0) == (3, 0)  # rank beyond the list: the last
+    everything = [x.T_base_grasp for x in g]
+    assert choose_grasp(g, 1, everything, 0.015, 20.0) == (1, 3)  # all repeat: the one at the rank
+
+
+class TwoGraspCell(FakeCell):
+    """Each observation offers the same two grasps on the target: rank 0 at x, rank 1 turned 90 degrees."""
+
+    def __call__(self, rgb, depth, intrinsics, T_base_cam):
+        res = super().__call__(rgb, depth, intrinsics, T_base_cam)
+        if res.grasps:
+            g0 = res.grasps[0]
+            T1 = _yaw_pose(90.0, g0.T_base_grasp[:3, 3])
+            g1 = Grasp3D(rect_px=g0.rect_px, score=0.5, depth_m=0.4, depth_rule="corners", T_cam_grasp=np.linalg.inv(T_base_cam) @ T1,
+                         T_base_grasp=T1, opening_m=0.05, too_wide=False, clearance_m=float("nan"), collision=False)
+            res.grasps.append(g1)
+        return res
+
+
+@pytest.mark.parametrize("avoid", [True, False])
+def test_a_failed_grasp_is_not_repeated_until_a_success_clears_the_memory(avoid):
+    res = run(TwoGraspCell(2, ["miss", "miss", "success", "success"]), avoid_failed_grasps=avoid)
+    ranks = [r.grasp["rank"] for r in res.rows if r.grasp]
+    skipped = [r.grasp["skipped_repeats"] for r in res.rows if r.grasp]
+    if avoid:
+        # miss with rank 0 -> rank 1 (passes rank 0 over) -> both failed: rank 0 again -> success clears: rank 0
+        assert ranks == [0, 1, 0, 0] and skipped == [0, 1, 2, 0]
+    else:
+        assert ranks == [0, 0, 0, 0] and skipped == [0, 0, 0, 0]
+    assert [r.outcome for r in res.rows][:4] == ["missed", "missed", "success", "success"]
+
+
+def test_failed_grasp_memory_config_is_validated():
+    with pytest.raises(StackgraspError, match="failed_grasp_angle_deg"):
+        LoopConfig(failed_grasp_angle_deg=120.0)
+    with pytest.raises(StackgraspError, match="failed_grasp_radius"):
+        LoopConfig(failed_grasp_radius=-0.01)

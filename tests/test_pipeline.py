@@ -198,7 +198,37 @@ def test_check_rigid_accepts_a_rounded_rotation():
 # collision zones
 
 
+@pytest.mark.parametrize("rule", ["corners", "centre", "top"])
+def test_bite_cap_keeps_the_palm_off_a_tall_object(rule):
+    d = _table()
+    d[47:54, 45:56] = 0.50  # a 10 cm tall object under the rectangle's middle; the corners on the table
+    free = grasp_depths(d, RECT, rule, grasp_depth_m=0.08, clearance_m=0.005)
+    capped = grasp_depths(d, RECT, rule, grasp_depth_m=0.08, clearance_m=0.005, max_bite_m=0.04)
+    assert free.z[0] == pytest.approx(0.58 if rule != "corners" else 0.595)  # 8 cm below the top, or the table
+    assert capped.z[0] == pytest.approx(0.54) and capped.rule == [f"{free.rule[0]}-bite"]  # top + 4 cm
+    shallow = grasp_depths(d, RECT, rule, grasp_depth_m=0.02, clearance_m=0.005, max_bite_m=0.04)
+    if rule != "corners":  # 2 cm below the top is within the bite: untouched
+        assert shallow.z[0] == pytest.approx(0.52) and shallow.rule == [rule]
+    d[:] = 0.6  # a flat table: the top is the table, the cap (0.64) lies below the corners' Z
+    assert grasp_depths(d, RECT, "corners", max_bite_m=0.04).rule == ["corners"]
+
+
 CAM = CameraIntrinsics(200, 200, 500.0, 500.0, 99.5, 99.5)
+
+
+def test_palm_clearance_by_hand():
+    from stackgrasp.pipeline.collision import palm_clearance
+
+    # TCP at 0.545 m, 45 mm fingers: the palm's underside at 0.5 m, where 1 px = 1 mm; a 130 x 40 mm footprint
+    # around (100, 100) along x: x 35..165, y 80..120
+    d = _table(0.6, 200)
+    rect, z = np.array([[100.0, 100.0, 40.0, 12.0, 0.0]]), np.array([0.545])
+    assert palm_clearance(d, rect, z, CAM, 0.045)[0] == pytest.approx(0.1, abs=1e-6)
+    d[85:90, 150:160] = 0.48  # a tall neighbour under the palm's end, far from the fingers
+    assert palm_clearance(d, rect, z, CAM, 0.045)[0] == pytest.approx(-0.02, abs=1e-6)
+    assert palm_clearance(d, np.array([[100.0, 100.0, 40.0, 12.0, 90.0]]), z, CAM, 0.045)[0] == pytest.approx(0.1, abs=1e-6)
+    d[:] = np.nan
+    assert np.isnan(palm_clearance(d, rect, z, CAM, 0.045)[0])
 
 
 def test_finger_zones_by_hand():
@@ -317,6 +347,18 @@ def test_collision_aware_rank_and_reject_and_max_grasps():
     assert [g.score for g in rejected.grasps] == pytest.approx([0.7, 0.6]) and rejected.counts["rejected"] == 1
     one = _pipeline(IMAGE_RECTS, SCORES, max_grasps=1)[0](rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
     assert len(one.grasps) == 1
+
+
+def test_a_palm_collision_is_a_collision_and_its_clearance_is_the_grasps():
+    rgb, depth = _scene()
+    pipe, _ = _pipeline(IMAGE_RECTS, SCORES)
+    rect = np.array([[132.0, 100.0, 40.0, 12.0, 90.0]])  # clear finger zones (the second kept grasp above)
+    assert not pipe.lift_grasps(rect, np.ones(1), depth, CAM, T_TOP_DOWN, BOX)[0].collision
+    depth[140:151, 125:141] = 0.50  # a 10 cm block 3 cm beside a finger zone (y 120..128): under the palm only
+    g = pipe.lift_grasps(rect, np.ones(1), depth, CAM, T_TOP_DOWN, BOX)[0]
+    assert g.collision and g.clearance_m == pytest.approx(0.50 - (0.595 - 0.045), abs=1e-6)
+    no_palm = GraspPipeline(None, pipe.grasp_model, PipelineConfig(finger_length_m=None), class_names=["bar", "other"])
+    assert not no_palm.lift_grasps(rect, np.ones(1), depth, CAM, T_TOP_DOWN, BOX)[0].collision
 
 
 def test_lift_grasps_drops_holes_and_flags_too_wide():

@@ -169,5 +169,7 @@ def format_sim_grasps(result: dict[str, Any]) -> str:
     lines.insert(1, "  ".join("-" * x for x in w))
     c = result["config"]
     lines.append(f"{c['scenes']} scenes from {c['first']} of seed {c['seed']}, mode {c['mode']}, "
-                 f"depth rule {c['pipeline']['depth_rule']}; weights {c['weights']}")
+                 f"depth rule {c['pipeline']['depth_rule']}, clearance {c['pipeline']['surface_clearance_m']} m, "
+                 f"grasp depth {c['pipeline']['grasp_depth_m']} m, collision-aware {c['pipeline']['collision_aware']}; "
+                 f"weights {c['weights']}")
     return "\n".join(lines)

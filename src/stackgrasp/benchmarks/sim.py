@@ -2,7 +2,9 @@
 
 A *trial* is a fresh stacked pile of ``n`` objects (``SimCell.from_pile(n, trial_seed)``)
 cleared by the loop (:mod:`stackgrasp.loop`) until nothing is detected or a limit is hit
-(``2 n + 2`` attempts, 3 failures in a row). Trial seeds come from
+(``2 n + 2`` attempts, 3 failures in a row); a grasp that failed is not repeated until the next
+success (``LoopConfig.avoid_failed_grasps``; ``--repeat-failed`` turns that off, as in the
+paper's Algorithm 1). Trial seeds come from
 ``SeedSequence([seed, n, trial])``, so a pile depends on the seed, its size and its index only:
 the same piles for every perception mode, any number of trials or sizes, any worker count.
 
@@ -144,6 +146,7 @@ class SimBenchConfig:
     depth_rule: str = "corners"
     clearance: float = 0.005
     max_consecutive_failures: int = 3
+    avoid_failed_grasps: bool = True
     save_frames: bool = False
     models_sha: dict[str, str | None] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
@@ -223,7 +226,8 @@ def run_trial(cfg: SimBenchConfig, n: int, trial: int, out_dir: str | PathLike[s
     t0 = time.perf_counter()
     with SimCell.from_pile(n, seed) as cell:
         loop_cfg = LoopConfig.for_cell(cell.config.motion, max_attempts=default_max_attempts(n),
-                                       max_consecutive_failures=cfg.max_consecutive_failures, save_frames=cfg.save_frames)
+                                       max_consecutive_failures=cfg.max_consecutive_failures, save_frames=cfg.save_frames,
+                                       avoid_failed_grasps=cfg.avoid_failed_grasps)
         res = run_cell(cell, perception_for(cfg.perception, pipe, cell), loop_cfg, run_dir=Path(out_dir) / "runs" / f"n{n}" / f"t{trial:03d}",
                        overwrite=True, n_objects=n, run_info={"bench": cfg.identity(), "n": n, "trial": trial, "seed": seed})
     return {"n": n, "trial": trial, "seed": seed, **res.summary,

@@ -200,6 +200,8 @@ def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int,
 @click.option("--clearance", default=0.005, show_default=True, type=float,
               help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Benchmark seed (trial piles derive from it).")
+@click.option("--avoid-failed/--repeat-failed", "avoid_failed", default=True, show_default=True,
+              help="Skip grasps that repeat one that failed since the last success (--repeat-failed: the paper's loop).")
 @click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
 @click.option("--grasp-weights", type=click.Path(dir_okay=False),
               help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
@@ -210,7 +212,7 @@ def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int,
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), help="Draw the bar plot beside the paper's (PNG).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def bench_sim(objects: str, trials: int, workers: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,
-              seed: int, detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
+              seed: int, avoid_failed: bool, detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
               json_path: str | None, plot_path: str | None, quiet: bool) -> None:
     """The simulated Table 5: fresh stacked piles cleared by the loop; per pile size top-object detection,
     HGSR, declutter rate, grasp success and erroneous touches per attempt, perception time."""
@@ -221,14 +223,15 @@ def bench_sim(objects: str, trials: int, workers: int, perception: str, collisio
         raise StackgraspError(f"--workers: expected at least 1, got {workers}")
     cfg = SimBenchConfig(sizes=parse_sizes(objects), trials=trials, perception=perception, collision_aware=collision_aware,
                          seed=seed, detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
-                         clearance=clearance, save_frames=save_frames).validate()
+                         clearance=clearance, avoid_failed_grasps=avoid_failed, save_frames=save_frames).validate()
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
     out = out_dir or f"runs/bench-sim/{perception}-collision-{collision_aware}-seed{seed}"
     report = run_sim_benchmark(cfg, out, workers=workers, progress=not quiet)
     click.echo(markdown_table(report))
     c = report["config"]
-    click.echo(f"perception {perception}, collision-aware {collision_aware}, depth rule {depth_rule} (clearance {clearance:g} m), seed {seed}; "
+    click.echo(f"perception {perception}, collision-aware {collision_aware}, depth rule {depth_rule} (clearance {clearance:g} m), "
+               f"{'failed grasps avoided' if avoid_failed else 'failed grasps repeated'}, seed {seed}; "
                f"{c['trials_run']} trials run, {c['trials_resumed']} resumed, {c['wall_s']:.0f} s on {workers} worker(s); results in {out}")
     if json_path:
         write_json_atomic(json_path, report)

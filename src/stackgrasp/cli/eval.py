@@ -207,9 +207,16 @@ def grasp_model_cmd(weights: Path, data: Path, split: str, pred_out: Path | None
               help="Execute each grasp in the pile as it lies, or as the labels judge grasps (alone).")
 @click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
               help="How the pipeline sets the grasp depth.")
+@click.option("--clearance", type=float, default=0.005, show_default=True,
+              help="Metres the TCP stops above the surface the corners rule finds (surface_clearance_m).")
+@click.option("--grasp-depth", type=float, default=0.02, show_default=True,
+              help="centre / top rules: metres below the surface the TCP goes (grasp_depth_m).")
+@click.option("--collision-aware", type=click.Choice(["off", "rank", "reject"]), default="off", show_default=True,
+              help="Rank down or reject grasps whose finger landing zones hold something higher.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Write per-object results and figures here.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def sim_grasps_cmd(weights: Path, scenes: int, seed: int, first: int, mode: str, depth_rule: str, json_path: Path | None, progress: bool) -> None:
+def sim_grasps_cmd(weights: Path, scenes: int, seed: int, first: int, mode: str, depth_rule: str, clearance: float,
+                   grasp_depth: float, collision_aware: str, json_path: Path | None, progress: bool) -> None:
     """Top-1 grasps of WEIGHTS on every top-layer object of held-out simulated scenes, executed by the simulated gripper.
 
     Each object's true visible box stands in for stage 1; crop, stage 2, depth and 3D are the
@@ -220,7 +227,9 @@ def sim_grasps_cmd(weights: Path, scenes: int, seed: int, first: int, mode: str,
     from stackgrasp.utils.io import write_json_atomic
 
     res = evaluate_sim_grasps(weights, scenes=scenes, seed=seed, first=first, mode=mode,
-                              pipeline_config=PipelineConfig(depth_rule=depth_rule), progress=progress)
+                              pipeline_config=PipelineConfig(depth_rule=depth_rule, surface_clearance_m=clearance,
+                                                             grasp_depth_m=grasp_depth, collision_aware=collision_aware).validate(),
+                              progress=progress)
     click.echo(format_sim_grasps(res))
     if json_path is not None:
         write_json_atomic(json_path, res)

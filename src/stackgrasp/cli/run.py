@@ -28,11 +28,13 @@ def run_group() -> None:
               help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
 @click.option("--max-attempts", type=click.IntRange(min=1), help="Attempt limit [default: 2 * objects + 2].")
 @click.option("--max-failures", default=3, show_default=True, type=click.IntRange(min=1), help="Consecutive failed attempts that stop the loop.")
+@click.option("--avoid-failed/--repeat-failed", "avoid_failed", default=True, show_default=True,
+              help="Skip grasps that repeat one that failed since the last success (--repeat-failed: the paper's loop).")
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write an annotated frame per step.")
 @click.option("--threads", default=1, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
 def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,
             detector_weights: str | None, grasp_weights: str | None, max_attempts: int | None, max_failures: int,
-            overlays: bool, threads: int) -> None:
+            avoid_failed: bool, overlays: bool, threads: int) -> None:
     """Clear one simulated pile with the loop, a line per step; the run folder gets every row and the summary."""
     from stackgrasp.benchmarks.sim import SimBenchConfig, parse_sizes
     from stackgrasp.loop import LoopConfig, run_cell
@@ -48,14 +50,15 @@ def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_
     parse_sizes(str(n_objects))
     cfg = SimBenchConfig(sizes=(n_objects,), trials=1, perception=perception, collision_aware=collision_aware, seed=seed,
                          detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
-                         clearance=clearance).validate()
+                         clearance=clearance, avoid_failed_grasps=avoid_failed).validate()
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
     pipe = load_pipeline(cfg.detector_weights, cfg.grasp_weights, cfg.pipeline_config())
     with SimCell.from_pile(n_objects, seed) as cell:
         perceive = perception_for(perception, pipe, cell)
         loop_cfg = LoopConfig.for_cell(cell.config.motion, max_attempts=max_attempts or default_max_attempts(n_objects),
-                                       max_consecutive_failures=max_failures, save_overlays=overlays)
+                                       max_consecutive_failures=max_failures, save_overlays=overlays,
+                                       avoid_failed_grasps=avoid_failed)
         res = run_cell(cell, perceive, loop_cfg, run_dir=out_dir, n_objects=n_objects,
                        run_info={"command": "run sim", **cfg.to_json()}, on_step=lambda r: click.echo(format_step(r)))
     click.echo(json.dumps(res.summary, indent=1))

@@ -53,7 +53,9 @@ class AttemptRecord:
             ``detection_correct`` are ``None`` where the step was judged on visible boxes only
             (:mod:`~stackgrasp.loop.sequential`: every step but the first, by default).
         grasp: the executed grasp: ``rank``, ``rect_px``, ``score``, ``T_base_grasp``, ``T_cam_grasp``,
-            ``opening_m``, ``depth_m``, ``depth_rule``, ``too_wide``, ``collision``, ``clearance_m``.
+            ``opening_m``, ``depth_m``, ``depth_rule``, ``too_wide``, ``collision``, ``clearance_m``,
+            ``half_turned``, ``skipped_repeats`` (better-ranked candidates passed over because they
+            repeat a failed grasp: :func:`~stackgrasp.loop.sequential.choose_grasp`).
         n_grasps: grasps the pipeline kept on the target.
         moves: per arm target (``observe``, ``pre_grasp``, ``near_grasp`` (the end of the fast
             part of the descent), ``grasp``, ``lift_start`` (the end of the slow part of the lift),

@@ -5,7 +5,8 @@ One step::
     move to the observation pose -> capture -> T_base_cam = arm.pose() @ T_hand_eye
     -> perception(rgb, depth, intrinsics, T_base_cam)
     -> no top object: stop
-    -> the grasp of rank ``grasp_rank`` (0: the pipeline's best) on the target;
+    -> the grasp of rank ``grasp_rank`` (0: the pipeline's best) on the target, skipping grasps
+       that repeat one that failed since the last success (``avoid_failed_grasps``);
        none: a failed attempt (``no_grasp``), observe again
     -> pre-grasp pose (backed off along the approach), open to the grasp's opening (the pipeline's, clamped to the stroke)
     -> descend along the approach to the grasp pose (fast, the last ``slow_distance`` slow), close
@@ -14,6 +15,16 @@ One step::
        is lower) to the place pose -> open (release) to the opening it came with
     -> back to the observation pose (first straight up to the carry height when below it);
        judge the attempt; log it
+
+Failed grasps are not repeated. A pile that did not change gives the same frame and the same
+ranked grasps, so a grasp that missed would be tried again and again until the failure limit.
+With ``avoid_failed_grasps`` the loop remembers the base-frame pose of every executed grasp that
+failed since the last success; a candidate *repeats* one when its TCP lies within
+``failed_grasp_radius`` of it and its closing direction within ``failed_grasp_angle_deg``
+(modulo half a turn: a parallel-jaw grasp and its twin are the same grasp). The executed grasp
+is the first candidate from rank ``grasp_rank`` on that repeats none; when every candidate
+repeats one, the best from ``grasp_rank`` on is executed anyway (the object may have moved less
+than the radius). The row's ``grasp`` says ``skipped_repeats``. A success clears the memory.
 
 Speeds: empty transfers at ``speed`` / ``acceleration`` (the cell's limits), the moves that
 carry what the gripper closed on (the lift after its start, the carry) at ``speed`` /
@@ -73,7 +84,7 @@ from stackgrasp.robot.interfaces import Arm, Camera, CameraFrame, Gripper, Robot
 from stackgrasp.robot.limits import LimitError
 from stackgrasp.simulation.camera import CameraIntrinsics
 
-__all__ = ["LoopConfig", "LoopResult", "Perception", "run_cell", "run_loop"]
+__all__ = ["LoopConfig", "LoopResult", "Perception", "choose_grasp", "repeats_failed", "run_cell", "run_loop"]
 
 
 class Perception(Protocol):
@@ -117,6 +128,10 @@ class LoopConfig:
             loop skip the carry of an object it holds.
         grasp_rank: which of the pipeline's ranked grasps to execute (0 = best; when fewer
             exist, the last).
+        avoid_failed_grasps: skip candidates that repeat a grasp that failed since the last
+            success (module docstring).
+        failed_grasp_radius: metres between TCPs within which a candidate repeats a failed grasp.
+        failed_grasp_angle_deg: degrees between closing directions (modulo 180) within which it does.
         match_iou: least IoU for the referee to identify the target object.
         detection_iou: IoU above which a target counts as correctly detected (Table 5: 0.5).
         truth_every_step: ask the referee for the full truth (top-layer test) at every step, not
@@ -139,6 +154,9 @@ class LoopConfig:
     slow_distance: float = 0.03
     held_width: float = 0.002
     grasp_rank: int = 0
+    avoid_failed_grasps: bool = True
+    failed_grasp_radius: float = 0.015
+    failed_grasp_angle_deg: float = 20.0
     match_iou: float = 0.25
     detection_iou: float = 0.5
     truth_every_step: bool = False
@@ -160,6 +178,11 @@ class LoopConfig:
             raise StackgraspError(f"LoopConfig.slow_distance: must be >= 0, got {self.slow_distance}")
         if self.grasp_rank < 0:
             raise StackgraspError(f"LoopConfig.grasp_rank: must be >= 0, got {self.grasp_rank}")
+        if not (self.failed_grasp_radius >= 0 and 0 <= self.failed_grasp_angle_deg <= 90):
+            raise StackgraspError(
+                f"LoopConfig: failed_grasp_radius must be >= 0 and failed_grasp_angle_deg in [0, 90], got "
+                f"{self.failed_grasp_radius}, {self.failed_grasp_angle_deg}"
+            )
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -217,6 +240,7 @@ class _Ctx:
     log: RunLog | None
     motion_s: float = 0.0
     last_rgb: np.ndarray | None = None
+    failed: list[np.ndarray] = field(default_factory=list)  # T_base_grasp of failed grasps since the last success
 
     def phase(self, name: str) -> None:
         if self.referee is not None:
@@ -393,6 +417,27 @@ def _referee_verdict(ctx: _Ctx, rec: AttemptRecord, obs: _Observation, target: i
     rec.erroneous_touches = {"count": len(wrong), "objects": _bodies_json(wrong, verdict.names), "by_phase": by_phase}
 
 
+def repeats_failed(T_base_grasp: np.ndarray, failed: Sequence[np.ndarray], radius: float, angle_deg: float) -> bool:
+    """Whether a grasp ``(4, 4)`` repeats one of ``failed``: TCPs within ``radius`` metres and closing
+    directions (grasp y, in the base frame) within ``angle_deg`` degrees, modulo half a turn."""
+    T = np.asarray(T_base_grasp, dtype=np.float64)
+    cos_min = np.cos(np.radians(angle_deg))
+    for F in failed:
+        if np.linalg.norm(T[:3, 3] - F[:3, 3]) <= radius and abs(float(T[:3, 1] @ F[:3, 1])) >= cos_min - 1e-12:
+            return True
+    return False
+
+
+def choose_grasp(grasps: Sequence[Any], rank: int, failed: Sequence[np.ndarray], radius: float, angle_deg: float) -> tuple[int, int]:
+    """``(index, skipped)``: the first of ``grasps`` from ``rank`` on (the last when fewer) that repeats none of
+    ``failed`` (:func:`repeats_failed`), and how many it passed over; when all repeat one, the one at ``rank``."""
+    start = min(rank, len(grasps) - 1)
+    for k in range(start, len(grasps)):
+        if not repeats_failed(grasps[k].T_base_grasp, failed, radius, angle_deg):
+            return k, k - start
+    return start, len(grasps) - start
+
+
 def _step(ctx: _Ctx, index: int, attempt: int) -> AttemptRecord:
     """One observation and (when something is detected) one attempt; the row without ``stop``."""
     t_step = time.perf_counter()
@@ -423,9 +468,11 @@ def _step(ctx: _Ctx, index: int, attempt: int) -> AttemptRecord:
     if not res.grasps:
         rec.outcome, rec.cause = "no_grasp", f"no grasp on the target {rec.target['name']}"
     else:
-        rank = min(ctx.cfg.grasp_rank, len(res.grasps) - 1)
+        failed = ctx.failed if ctx.cfg.avoid_failed_grasps else []
+        rank, skipped = choose_grasp(res.grasps, ctx.cfg.grasp_rank, failed, ctx.cfg.failed_grasp_radius,
+                                     ctx.cfg.failed_grasp_angle_deg)
         grasp = res.grasps[rank]
-        rec.grasp = _grasp_json(grasp, rank)
+        rec.grasp = {**_grasp_json(grasp, rank), "skipped_repeats": skipped}
         lifted, holding_close = _execute(ctx, grasp, rec)
         executed = "closed_m" in rec.gripper
         if not executed:
@@ -435,6 +482,10 @@ def _step(ctx: _Ctx, index: int, attempt: int) -> AttemptRecord:
             rec.outcome, rec.cause = _sensor_outcome(rec)
     if ctx.referee is not None:
         _referee_verdict(ctx, rec, obs, target, lifted, holding_close, executed)
+    if rec.outcome == "success":
+        ctx.failed.clear()
+    elif rec.grasp is not None:
+        ctx.failed.append(np.asarray(grasp.T_base_grasp, dtype=np.float64))
     rec.timings_ms = {
         "capture": round(obs.capture_ms, 3),
         "perception": _timings_json(res.timings_ms),

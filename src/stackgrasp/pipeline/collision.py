@@ -10,8 +10,11 @@ the centre, across it ``finger width`` wide (all converted to pixels at the TCP 
 
     clearance = min(valid depth in the zone) - Z        (metres along the optical axis)
 
-per zone; a grasp's clearance is the smaller of its two zones'. ``clearance < -tolerance`` is a
-**collision**. A zone without a valid reading (holes, outside the image) says nothing: its
+per zone. The **palm** (``palm_along_m`` along the closing direction by ``palm_across_m``
+across, centred on the grasp) comes down to ``finger_length`` above the fingertips, so in its
+footprint anything higher than ``Z - finger_length`` is hit as well (:func:`palm_clearance`,
+the same sampling). A grasp's clearance is the smallest of its two zones' and its palm's
+(without a finger length, of the zones only). ``clearance < -tolerance`` is a **collision**. A zone without a valid reading (holes, outside the image) says nothing: its
 clearance is NaN and it does not count as a collision. Zones are sampled on a grid about one
 pixel apart (the same number of samples per zone for all grasps, so it is one NumPy gather).
 
@@ -27,7 +30,7 @@ import numpy as np
 from stackgrasp.pipeline.depth import sample_depth
 from stackgrasp.pipeline.frames import Pinhole, metres_per_pixel
 
-__all__ = ["COLLISION_MODES", "collision_order", "finger_zones", "zone_clearance"]
+__all__ = ["COLLISION_MODES", "collision_order", "finger_zones", "palm_clearance", "zone_clearance"]
 
 COLLISION_MODES = ("off", "reject", "rank")
 
@@ -106,6 +109,34 @@ def zone_clearance(
     clear = zone_min - z[:, None]
     both = np.isfinite(clear)
     return np.where(both.any(1), np.min(np.where(both, clear, np.inf), 1), np.nan)
+
+
+def palm_clearance(
+    depth: np.ndarray, rects: np.ndarray, z: np.ndarray, intr: Pinhole, finger_length_m: float,
+    palm_along_m: float = 0.13, palm_across_m: float = 0.04,
+) -> np.ndarray:
+    """Clearance ``(k,)`` metres of the palm's footprint above the palm's underside (module rule; NaN = unknown).
+
+    Args:
+        depth: ``(H, W)`` metres, 0 / NaN = missing.
+        rects: ``(k, 5)`` grasp rectangles in image pixels (centre and closing direction used).
+        z: ``(k,)`` TCP (fingertip) depths in metres; the palm's underside is ``finger_length_m`` less.
+        palm_along_m, palm_across_m: the footprint along / across the closing direction.
+    """
+    from stackgrasp.pipeline.depth import rect_samples
+
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    if len(r) == 0:
+        return np.zeros(0)
+    z_palm = np.asarray(z, dtype=np.float64).reshape(-1) - finger_length_m
+    foot = r.copy()
+    foot[:, 2] = palm_along_m / metres_per_pixel(r[:, 4], z_palm, intr)
+    foot[:, 3] = palm_across_m / metres_per_pixel(r[:, 4] + 90.0, z_palm, intr)
+    foot[~np.isfinite(foot[:, 2:4]).all(1), 2:4] = 0.0
+    vals = sample_depth(depth, rect_samples(foot))
+    ok = np.isfinite(vals)
+    lowest = np.where(ok.any(-1), np.min(np.where(ok, vals, np.inf), -1), np.nan)
+    return lowest - z_palm
 
 
 def collision_order(collision: np.ndarray, mode: str) -> np.ndarray:

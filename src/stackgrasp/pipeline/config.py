@@ -23,7 +23,14 @@ class PipelineConfig:
         stroke_m: the gripper's widest opening (2F-85: 0.085 m); openings are clamped to it.
         finger_width_m, finger_thickness_m: finger pad size across / along the closing direction.
         zone_width: landing-zone width from the ``gripper`` (``finger_width_m``) or the ``rect``'s ``h``.
-        collision_tolerance_m: a zone point higher than the fingertips by more than this is a collision.
+        collision_tolerance_m: a zone point higher than the fingertips (or a palm-footprint point
+            higher than the palm) by more than this is a collision.
+        finger_length_m: fingertips to the palm's underside (``None``: no palm check, no bite cap).
+        palm_margin_m: the TCP goes at most ``finger_length_m - palm_margin_m`` below the object's
+            top (the bite cap of :mod:`~stackgrasp.pipeline.depth`).
+        palm_along_m, palm_across_m: the palm's footprint along / across the closing direction.
+            Defaults: the simulated gripper's (``GripperConfig``: 45 mm fingers, a 13 x 4 cm palm,
+            the labels' 5 mm palm margin).
         opening_margin_m: added to the rectangle's opening (the simulated labels' ``w`` already
             holds a 2 cm margin, so 0 by default).
         grasp_depth_m: ``centre`` / ``top``: how far below the surface the TCP goes.
@@ -48,6 +55,10 @@ class PipelineConfig:
     finger_thickness_m: float = 0.008
     zone_width: str = "gripper"
     collision_tolerance_m: float = 0.003
+    finger_length_m: float | None = 0.045
+    palm_margin_m: float = 0.005
+    palm_along_m: float = 0.13
+    palm_across_m: float = 0.04
     opening_margin_m: float = 0.0
     grasp_depth_m: float = 0.02
     surface_clearance_m: float = 0.005
@@ -71,13 +82,23 @@ class PipelineConfig:
         for name in ("stroke_m", "finger_width_m", "finger_thickness_m", "target_dilation", "crop_min_side"):
             if not getattr(self, name) > 0:
                 raise StackgraspError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("collision_tolerance_m", "opening_margin_m", "grasp_depth_m", "surface_clearance_m", "crop_margin",
+        if self.finger_length_m is not None and not self.finger_length_m > self.palm_margin_m:
+            raise StackgraspError(f"finger_length_m must exceed palm_margin_m ({self.palm_margin_m}), got {self.finger_length_m}")
+        for name in ("palm_along_m", "palm_across_m"):
+            if not getattr(self, name) > 0:
+                raise StackgraspError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("palm_margin_m", "collision_tolerance_m", "opening_margin_m", "grasp_depth_m", "surface_clearance_m", "crop_margin",
                      "depth_window_px", "max_grasps"):
             if not getattr(self, name) >= 0:
                 raise StackgraspError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.stage2_pre_nms_top_k is not None and self.stage2_pre_nms_top_k < 1:
             raise StackgraspError(f"stage2_pre_nms_top_k must be at least 1 (or None), got {self.stage2_pre_nms_top_k}")
         return self
+
+    @property
+    def max_bite_m(self) -> float | None:
+        """The deepest the TCP goes below the object's top, ``finger_length_m - palm_margin_m`` (``None``: no cap)."""
+        return None if self.finger_length_m is None else self.finger_length_m - self.palm_margin_m
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -25,6 +25,12 @@ one gave ``Z`` (a grasp with no valid depth at all gets NaN and is dropped by th
 
 ``centre`` and ``top`` never go deeper than the ``corners`` rule's ``Z`` (the surface the
 fingertips would land on, minus the clearance): then the result is ``<rule>-capped``.
+
+The palm. Fingers are ``finger_length`` long, so the fingertips can go at most that far below
+the object's top before the palm lands on it. With ``max_bite_m`` (finger length minus a margin)
+no rule goes deeper than the object's top inside the rectangle (as the ``top`` rule finds it)
+plus ``max_bite_m``: a tall object (a standing bottle, a box) is gripped near its top instead of
+the palm pressing on it. The result is then ``<rule>-bite``.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ __all__ = [
     "DepthEstimate",
     "corner_surface",
     "grasp_depths",
+    "object_top",
     "points_in_rbox",
     "rect_samples",
     "sample_depth",
@@ -150,14 +157,39 @@ def grasp_depths(
     radius: int = 2,
     grasp_depth_m: float = 0.02,
     clearance_m: float = 0.005,
+    max_bite_m: float | None = None,
 ) -> DepthEstimate:
     """TCP depths of rectangles ``(k, 5)`` (image px) in a depth image ``(H, W)`` metres by ``rule``.
 
-    ``target_box`` ``(5,)``: the object box, which limits the ``top`` rule to the object's pixels.
+    ``target_box`` ``(5,)``: the object box, which limits the ``top`` rule (and the bite cap) to the
+    object's pixels. ``max_bite_m``: the deepest the TCP goes below that top (``None``: no cap).
     """
     if rule not in DEPTH_RULES:
         raise ValueError(f"depth rule must be one of {', '.join(DEPTH_RULES)}, got {rule!r}")
     r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    est = _rule_depths(depth, r, rule, target_box, radius, grasp_depth_m, clearance_m)
+    if max_bite_m is None or len(r) == 0:
+        return est
+    deepest = object_top(depth, r, target_box) + max_bite_m
+    bite = np.isfinite(deepest) & np.isfinite(est.z) & (est.z > deepest)
+    z = np.where(bite, deepest, est.z)
+    return DepthEstimate(z, [f"{n}-bite" if b else n for n, b in zip(est.rule, bite)], est.surface)
+
+
+def object_top(depth: np.ndarray, rects: np.ndarray, target_box: np.ndarray | None = None) -> np.ndarray:
+    """``(k,)`` the smallest valid depth (metres) of each rectangle's pixels on ``target_box`` (all of them without a box); NaN for none."""
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    if len(r) == 0:
+        return np.zeros(0)
+    pts = rect_samples(r)
+    vals = sample_depth(depth, pts)
+    if target_box is not None:
+        vals = np.where(points_in_rbox(pts, target_box), vals, np.nan)
+    return _nan_reduce(np.nanmin, vals, -1)
+
+
+def _rule_depths(depth: np.ndarray, r: np.ndarray, rule: str, target_box: np.ndarray | None, radius: int,
+                 grasp_depth_m: float, clearance_m: float) -> DepthEstimate:
     surface, source = corner_surface(depth, r, radius)
     cap = surface - clearance_m
     if rule == "corners":
@@ -173,11 +205,7 @@ def grasp_depths(
             ref = np.where(missing, inner, ref)
             names = ["interior" if m else n for m, n in zip(missing, names)]
     else:
-        pts = rect_samples(r)
-        vals = sample_depth(depth, pts)
-        if target_box is not None:
-            vals = np.where(points_in_rbox(pts, target_box), vals, np.nan)
-        ref = _nan_reduce(np.nanmin, vals, -1) if len(r) else np.zeros(0)
+        ref = object_top(depth, r, target_box)
         names = ["top"] * len(r)
     z = ref + grasp_depth_m
     capped = np.isfinite(cap) & (z > cap)

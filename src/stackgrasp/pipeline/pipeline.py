@@ -41,7 +41,7 @@ from stackgrasp.errors import StackgraspError
 from stackgrasp.models.detection.inference import predict_objects
 from stackgrasp.models.detection.yolo import YOLOv3
 from stackgrasp.models.grasp.detector import GraspDetector
-from stackgrasp.pipeline.collision import collision_order, zone_clearance
+from stackgrasp.pipeline.collision import collision_order, palm_clearance, zone_clearance
 from stackgrasp.pipeline.config import PipelineConfig
 from stackgrasp.pipeline.depth import grasp_depths, points_in_rbox
 from stackgrasp.pipeline.frames import Pinhole, check_rigid, grasp_poses, metres_per_pixel
@@ -268,7 +268,7 @@ class GraspPipeline:
         if len(s) != len(r):
             raise StackgraspError(f"lift_grasps: {len(r)} rectangles but {len(s)} scores")
         est = grasp_depths(depth, r, cfg.depth_rule, target_box, cfg.depth_window_px, cfg.grasp_depth_m,
-                           cfg.surface_clearance_m)
+                           cfg.surface_clearance_m, cfg.max_bite_m)
         ok = np.isfinite(est.z) & (est.z > 0)
         counts = {"no_depth": int((~ok).sum())}
         r, s, z = r[ok], s[ok], est.z[ok]
@@ -276,6 +276,9 @@ class GraspPipeline:
         needed = r[:, 2] * metres_per_pixel(r[:, 4], z, intr) + cfg.opening_margin_m
         opening = np.minimum(needed, cfg.stroke_m)
         clearance = zone_clearance(depth, r, z, opening, intr, cfg.finger_width_m, cfg.finger_thickness_m, cfg.zone_width)
+        if cfg.finger_length_m is not None:
+            palm = palm_clearance(depth, r, z, intr, cfg.finger_length_m, cfg.palm_along_m, cfg.palm_across_m)
+            clearance = np.where(np.isfinite(palm) & ~(clearance <= palm), palm, clearance)  # the smaller; NaN says nothing
         collision = np.isfinite(clearance) & (clearance < -cfg.collision_tolerance_m)
         order = collision_order(collision, cfg.collision_aware)
         counts["collisions"] = int(collision.sum())
