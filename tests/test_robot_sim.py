@@ -24,7 +24,7 @@ from stackgrasp.simulation.meshes import rpy_to_matrix  # noqa: E402
 from stackgrasp.simulation.objects import get_spec, nominal_appearance  # noqa: E402
 from stackgrasp.simulation.scene import PileWorld  # noqa: E402
 
-STILL = SimCellConfig(render=RenderConfig(light_jitter=False))
+STILL = SimCellConfig(render=RenderConfig(light_jitter=False), kinematic_transfers=False)  # every move stepped
 """Fixed light, so two renders of one scene can be compared pixel for pixel."""
 
 
@@ -496,3 +496,56 @@ def test_validated_grasps_early_stop_gives_the_full_runs_best_grasp():
         assert all(np.array_equal(p, cell.world.pose(o)[0]) for p, o in zip(state[1], cell.world.objects))
         with pytest.raises(StackgraspError, match="max_clean"):
             cell.validated_grasps(top[0], max_clean=0)
+
+
+def test_a_transfer_through_free_space_is_not_stepped_and_one_near_a_body_is():
+    cfg = SimCellConfig(render=RenderConfig(light_jitter=False))
+    assert cfg.kinematic_transfers
+    with SimCell.from_pile(1, 2, cfg) as cell:
+        obj = cell.world.objects[0]
+        top = cell.world.aabb(obj)[1][2]
+        x, y, _ = cell.world.pose(obj)[0]
+        steps = cell.steps
+        high = _top_down((x, y, top + 0.15))
+        assert cell.arm.move_to(high, 0.5, 1.5)  # from the observation pose to well above the object: free
+        assert cell.raw_arm.last_move_steps == 0 and cell.steps == steps and cell.raw_arm.kinematic_moves == 1
+        np.testing.assert_allclose(cell.arm.pose(), high, atol=1e-9)
+        assert cell.raw_arm.free_path(high, _top_down((x, y, top + 0.06)))
+        assert not cell.raw_arm.free_path(high, _top_down((x, y, top + 0.01)))  # within the 3 cm margin
+        assert not cell.raw_arm.free_path(high, _top_down((x, y, top - 0.01)))
+        assert cell.arm.move_to(_top_down((x, y, top + 0.01)), 0.5, 1.5)  # near the object: stepped
+        assert cell.raw_arm.last_move_steps > 0 and cell.steps > steps
+        # the gripper stays where it was put: the constraint holds it there
+        here = cell.arm.pose()
+        cell.wait(0.2)
+        assert pose_error(cell.arm.pose(), here)[0] < 1e-3
+
+
+def test_the_floor_plane_blocks_a_free_path_below_it():
+    with SimCell.from_pile(1, 2, SimCellConfig(render=RenderConfig(light_jitter=False))) as cell:
+        assert not cell.raw_arm.free_path(cell.arm.pose(), _top_down((0.9, 0.9, -0.9)))
+
+
+def _shove(sleeping: bool) -> tuple[float, float, set]:
+    """Drift of a lone object over 0.5 s, then how far closed fingers swept through its middle shove it, and the touches."""
+    with SimCell.from_pile(1, 3, SimCellConfig(render=RenderConfig(light_jitter=False), sleeping=sleeping)) as cell:
+        obj = cell.world.objects[0]
+        lo, hi = cell.world.aabb(obj)
+        y = cell.world.pose(obj)[0][1]
+        before = np.array(cell.world.pose(obj)[0])
+        cell.wait(0.5)
+        drift = float(np.linalg.norm(np.array(cell.world.pose(obj)[0]) - before))
+        cell.gripper.close()
+        assert cell.raw_arm.move_to(_top_down((lo[0] - 0.05, y, hi[2] / 2)), 0.5, 1.5)
+        cell.set_phase("push")
+        cell.raw_arm.move_to(_top_down((hi[0] + 0.05, y, hi[2] / 2)), 0.2, 1.0)
+        cell.settle()
+        return drift, float(np.linalg.norm(np.array(cell.world.pose(obj)[0]) - before)), cell.touches()["push"]
+
+
+def test_a_sleeping_object_wakes_when_the_gripper_pushes_it_and_moves_as_an_awake_one():
+    drift, moved, touched = _shove(True)
+    assert drift < 1e-4  # asleep: no creep beyond a first step's
+    drift_awake, moved_awake, touched_awake = _shove(False)
+    assert moved > 0.05 and touched == touched_awake != set()
+    assert moved == pytest.approx(moved_awake, abs=2e-3)

@@ -189,7 +189,7 @@ class SimBenchConfig:
             d.pop(k)
         d["collision_aware"] = COLLISION_CHOICES[self.collision_aware]
         cell = SimCellConfig()
-        d["cell"] = {"motion": asdict(cell.motion), "remove_settled": cell.remove_settled}
+        d["cell"] = {"motion": asdict(cell.motion), "remove_settled": cell.remove_settled, "kinematic_transfers": cell.kinematic_transfers}
         return d
 
     def to_json(self) -> dict[str, Any]:

@@ -11,7 +11,14 @@ PyBullet client:
   or ``stop_torque`` (contact; UR's protective stop), and reports the
   target reached (True) when, after the last set-point and a wait until the tool has arrived
   (within 1 mm and 0.2 deg, palm slower than 1 cm/s; at most ``settle_steps``), the tool is
-  within ``reach_tolerance`` and ``angle_tolerance_deg`` of it. The tool frame is the package's (z = approach, y =
+  within ``reach_tolerance`` and ``angle_tolerance_deg`` of it. A *transfer through free space*
+  is not stepped (``SimCellConfig.kinematic_transfers``): when the box swept by the gripper
+  along the move (its links' boxes at poses 1 cm / 5 deg apart, grown by the gap between them
+  and a 3 cm margin) overlaps no other body's box, nothing can touch the gripper on the way, so
+  the tool is put at the target at rest directly (:meth:`SimArm.move_to`); the rest of the world
+  does not advance meanwhile (objects at rest stay at rest; the referee lets the world settle
+  before judging). The moves that matter (the descent onto the pile, the lift and carry with an
+  object, anything near a body) are always stepped. The tool frame is the package's (z = approach, y =
   closing direction, origin = TCP between the fingertips); :attr:`SimGripper.T_body_tool`
   maps it to the palm's own frame (approach along -z).
 * **Gripper** (:class:`SimParallelGripper`): the two prismatic fingers. ``open(width)`` drives
@@ -37,6 +44,12 @@ PyBullet client:
   simulated gripper, :func:`stackgrasp.simulation.grasps.label_grasps`). Cheaper views for the
   referee: :meth:`SimCell.frame_boxes` (the visible boxes of the last capture, without the
   alone renders of the top-layer test) and :meth:`SimCell.settle` (step until the objects rest).
+* **A pile at rest sleeps** (``SimCellConfig.sleeping``): the objects use Bullet's
+  deactivation: a body below its sleeping speeds for 2 s, or any body once :meth:`SimCell.settle`
+  (and the cell's creation) finds the whole world at rest, sleeps and costs the solver nothing;
+  contact with an awake body (the gripper, a falling object) wakes it and everything it
+  touches. Only the creep of a pile that is already at rest is lost (sub-millimetre drift of
+  the solver); a step of an untouched pile costs ~50 times less.
 * **Settled objects leave**: right before each capture, objects at rest in the bin or on the
   floor are removed from the physics world (``SimCellConfig.remove_settled``); they can no
   longer matter, yet resting bodies in contact cost solver time in every step.
@@ -234,6 +247,11 @@ class SimCellConfig:
             off the table) leave the physics world (:meth:`SimCell.object_states` keeps reporting
             them as they were then): they can never matter again, and resting bodies in contact
             cost solver time in every step.
+        kinematic_transfers: moves whose swept box is clear of every other body are made
+            without stepping the physics (module docstring: the same outcome, a fraction of the
+            time; ``False`` steps every move).
+        sleeping: the objects may sleep (module docstring: Bullet's deactivation; a pile at
+            rest costs almost nothing per step until something touches it).
     """
 
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -248,6 +266,8 @@ class SimCellConfig:
     holding_min_width: float = 0.002
     max_grip_force: float = 235.0
     remove_settled: bool = True
+    kinematic_transfers: bool = True
+    sleeping: bool = True
 
 
 @dataclass(frozen=True)
@@ -393,11 +413,16 @@ class SimArm(Arm):
     wrap it in a :class:`~stackgrasp.robot.limits.LimitedArm` (the cell does).
     """
 
-    def __init__(self, physics: _CellPhysics, tracking: ArmTracking | None = None) -> None:
+    FREE_MARGIN = 0.03
+    """Metres between the swept box and any other body's box for a move to count as through free space."""
+
+    def __init__(self, physics: _CellPhysics, tracking: ArmTracking | None = None, kinematic_transfers: bool = False) -> None:
         self._physics = physics
         self.tracking = tracking or ArmTracking()
+        self.kinematic_transfers = bool(kinematic_transfers)
         self._target = physics.gripper.tool_pose()
         self.moves = 0
+        self.kinematic_moves = 0
         self.last_move_steps = 0
 
     @property
@@ -430,6 +455,13 @@ class SimArm(Arm):
         tr = self.tracking
         physics = self._physics
         start = self.pose()
+        if self.kinematic_transfers and self.free_path(start, T):
+            self.moves += 1
+            self.kinematic_moves += 1
+            self.last_move_steps = 0
+            physics.gripper.place_tool(T)
+            self._target = T
+            return True
         dist, angle = pose_error(start, T)
         length = max(dist, angle * tr.rotation_radius)
         path = trapezoid_profile(length, speed, acceleration, physics.dt) / length if length > 1e-9 else np.ones(1)
@@ -450,6 +482,41 @@ class SimArm(Arm):
             return d <= tr.reach_tolerance and a <= math.radians(tr.angle_tolerance_deg)
         finally:
             self.last_move_steps = physics.steps - steps0
+
+    def free_path(self, start: np.ndarray, T: np.ndarray, margin: float | None = None) -> bool:
+        """Whether the straight move ``start -> T`` (tool poses ``(4, 4)``) sweeps a box clear of every
+        other body's axis-aligned box by ``margin`` metres (default :attr:`FREE_MARGIN`); module docstring."""
+        pb = import_pybullet()
+
+        g, client = self._physics.gripper, self._physics.client
+        margin = self.FREE_MARGIN if margin is None else float(margin)
+        corners = []
+        for link in range(-1, pb.getNumJoints(g.body, physicsClientId=client)):
+            lo, hi = (np.asarray(v, dtype=np.float64) for v in pb.getAABB(g.body, link, physicsClientId=client))
+            corners.append(np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3))
+        P = np.concatenate(corners)
+        start = np.asarray(start, dtype=np.float64)
+        P_tool = (P - start[:3, 3]) @ start[:3, :3]  # the gripper's box corners in the tool frame
+        dist, angle = pose_error(start, T)
+        n = max(1, math.ceil(dist / 0.01), math.ceil(angle / math.radians(5.0)))
+        reach = float(np.linalg.norm(P_tool, axis=1).max())
+        grow = dist / n + reach * angle / n + margin
+        at = _Interpolation(start, np.asarray(T, dtype=np.float64))
+        pts = np.concatenate([P_tool @ Ti[:3, :3].T + Ti[:3, 3] for Ti in (at(i / n) for i in range(n + 1))])
+        lo, hi = pts.min(0) - grow, pts.max(0) + grow
+        for k in range(pb.getNumBodies(physicsClientId=client)):
+            body = pb.getBodyUniqueId(k, physicsClientId=client)
+            if body == g.body:
+                continue
+            for link in range(-1, pb.getNumJoints(body, physicsClientId=client)):
+                blo, bhi = pb.getAABB(body, link, physicsClientId=client)
+                if max(abs(v) for v in (*blo, *bhi)) >= 1e20:  # a plane (the floor): the half-space below its origin
+                    top = pb.getBasePositionAndOrientation(body, physicsClientId=client)[0][2]
+                    if lo[2] <= top:
+                        return False
+                elif all(blo[i] <= hi[i] and bhi[i] >= lo[i] for i in range(3)):
+                    return False
+        return True
 
     def _settle(self, T: np.ndarray) -> None:
         """Step after the last set-point until the tool has arrived (:class:`ArmTracking`), at most ``settle_steps``."""
@@ -645,7 +712,7 @@ class SimCell:
                 raise StackgraspError(f"SimCellConfig: the {name} (TCP at {np.round(T[:3, 3], 3).tolist()}) is outside the arm's limits")
         gripper = SimGripper(world.client, cfg.gripper)
         self._physics = _CellPhysics(world, gripper)
-        self.raw_arm = SimArm(self._physics, cfg.tracking)
+        self.raw_arm = SimArm(self._physics, cfg.tracking, cfg.kinematic_transfers)
         self.raw_arm.teleport(self.observation_pose, cfg.gripper.max_opening)
         self.arm = LimitedArm(self.raw_arm, cfg.limits)
         self.gripper = SimParallelGripper(self._physics, cfg.holding_min_width, cfg.max_grip_force)
@@ -656,6 +723,8 @@ class SimCell:
         self._boxes: list[VisibleObject] | None = None  # visible boxes of the last capture, once asked for
         self._capture_state: int | None = None  # PyBullet state id of the world at the last capture
         self._capture_supports: dict[int, set[int]] = {}  # and its support graph
+        if cfg.sleeping:
+            self._allow_sleep()
         self.camera = SimEyeInHandCamera(
             self._physics, self.arm, self.T_hand_eye, cfg.render, cam_rng, on_capture=self._keep_capture_state,
             before_capture=self._remove_settled if cfg.remove_settled else None,
@@ -726,7 +795,23 @@ class SimCell:
             n = min(check_every, steps - done)
             self._physics.step(n)
             done += n
+        if self.config.sleeping:
+            self._sleep_now()
         return True
+
+    def _allow_sleep(self) -> None:
+        """Let every object sleep (Bullet's deactivation) and, the pile being settled, put it to sleep now."""
+        pb = import_pybullet()
+
+        for o in self.world.objects:
+            pb.changeDynamics(o.body, -1, activationState=pb.ACTIVATION_STATE_ENABLE_SLEEPING, physicsClientId=self.world.client)
+        self._sleep_now()
+
+    def _sleep_now(self) -> None:
+        pb = import_pybullet()
+
+        for o in self.world.objects:
+            pb.changeDynamics(o.body, -1, activationState=pb.ACTIVATION_STATE_SLEEP, physicsClientId=self.world.client)
 
     @property
     def removed(self) -> dict[int, ObjectState]:

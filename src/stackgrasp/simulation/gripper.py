@@ -355,6 +355,16 @@ class SimGripper:
         self.drive_fingers(2 * half, self.config.grip_force * 4)
         self.command_tool_pose(T_world_tool)
 
+    def place_tool(self, T_world_tool: np.ndarray) -> None:
+        """Put the tool at ``T_world_tool`` at rest, the fingers as they are (joint states and drives
+        untouched), the constraint pointed there: a transfer without physics (nothing is stepped)."""
+        pb = import_pybullet()
+
+        base, q = self._body_pose_for_tool(T_world_tool)
+        pb.resetBasePositionAndOrientation(self.body, base, q, physicsClientId=self.client)
+        pb.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
+        self.command_tool_pose(T_world_tool)
+
     def drive_fingers(self, opening: float, force: float) -> None:
         """Drive both fingers (position control at ``finger_speed``) towards ``opening`` metres apart, each with at most ``force`` N."""
         self._hold_fingers(float(np.clip(opening / 2, 0.0, self.config.max_opening / 2)), float(force))
