@@ -138,7 +138,9 @@ def test_config_validation():
         with pytest.raises(StackgraspError, match=what):
             SimBenchConfig(**kw).validate()
     cfg = SimBenchConfig(sizes=(2,), collision_aware="on").validate()
-    assert cfg.identity()["collision_aware"] == "rank" and cfg.models_sha["detector"]
+    assert cfg.identity()["collision_aware"] == "on" and cfg.models_sha["detector"]
+    pc = cfg.pipeline_config()
+    assert (pc.collision_aware, pc.target_choice) == ("rank", "clear")
     assert cfg.pipeline_config().collision_aware == "rank"
 
 

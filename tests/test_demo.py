@@ -83,7 +83,9 @@ def test_pipeline_config_checks_the_exposed_settings():
     pc = D.pipeline_config("rank", "top", 0.01)
     assert (pc.collision_aware, pc.depth_rule, pc.surface_clearance_m) == ("rank", "top", 0.01)
     assert D.pipeline_config().surface_clearance_m == 0.005  # the pipeline's default
+    assert (D.pipeline_config("on").collision_aware, D.pipeline_config("on").target_choice) == ("rank", "clear")
+    assert D.pipeline_config("rank").target_choice == "score" and D.pipeline_config("off").collision_aware == "off"
     for kw, what in (({"clearance": -0.001}, "--clearance"), ({"clearance": True}, "--clearance"), ({"clearance": D.MAX_CLEARANCE}, "--clearance"),
-                     ({"depth_rule": "bottom"}, "depth_rule"), ({"collision_aware": "maybe"}, "collision_aware")):
+                     ({"depth_rule": "bottom"}, "depth_rule"), ({"collision_aware": "maybe"}, "collision-aware")):
         with pytest.raises(StackgraspError, match=what):
             D.pipeline_config(**kw)

@@ -392,3 +392,56 @@ def test_no_detection_no_target_and_bad_inputs():
         GraspPipeline(None, StubGrasp(IMAGE_RECTS, SCORES, crop_size=48))
     with pytest.raises(StackgraspError, match="depth_rule"):
         PipelineConfig(depth_rule="mean").validate()
+
+
+class SequenceStub(StubGrasp):
+    """Stage 2 that answers its k-th call with the k-th (rects, scores) pair."""
+
+    def __init__(self, answers: list[tuple[np.ndarray, np.ndarray]], input_size: int = 64):
+        super().__init__(answers[0][0], answers[0][1], input_size)
+        self.answers = [(torch.tensor(r), torch.tensor(s)) for r, s in answers]
+
+    def forward(self, x: torch.Tensor):
+        self.inputs.append(x.clone())
+        r, s = self.answers[min(len(self.inputs) - 1, len(self.answers) - 1)]
+        return [{"grasps": r, "scores": s}]
+
+
+OTHER = np.array([30.0, 30.0, 20.0, 10.0, 0.0])
+
+
+def _two_targets(second_rect: np.ndarray, **cfg) -> GraspPipeline:
+    c = PipelineConfig(**cfg)
+    m_a, _ = crop_matrix(BOX, 64, c.crop_margin, c.crop_min_side)
+    m_b, _ = crop_matrix(OTHER, 64, c.crop_margin, c.crop_min_side)
+    stub = SequenceStub([(transform_grasps(IMAGE_RECTS[:1], m_a), np.array([0.9])),  # on the bar, a finger on the neighbour
+                         (transform_grasps(second_rect[None], m_b), np.array([0.5]))])
+    return GraspPipeline(None, stub, c, class_names=["bar", "other"])
+
+
+@pytest.mark.parametrize("choice, candidates, second, target, tried", [
+    ("score", 3, "clear", 0, 1),  # the paper's: the best-scored detection, whatever its grasps
+    ("clear", 3, "clear", 1, 2),  # its only grasp collides: the next detection, whose grasp is clear
+    ("clear", 1, "clear", 0, 1),  # may try one detection only
+    ("clear", 3, "blocked", 0, 2),  # nothing clear anywhere: the best-scored detection stays the target
+])
+def test_clear_target_choice(choice, candidates, second, target, tried):
+    rgb, depth = _scene()
+    second_rect = np.array([30.0, 30.0, 20.0, 8.0, 90.0])
+    if second == "blocked":
+        depth[12:20, 24:37] = 0.50  # a block under one finger of the second detection's grasp
+    pipe = _two_targets(second_rect, target_choice=choice, target_candidates=candidates)
+    res = pipe(rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
+    assert res.target == target and res.counts["targets_tried"] == tried
+    assert len(pipe.grasp_model.inputs) == tried  # stage 2 ran once per detection tried
+    np.testing.assert_allclose(res.target_box, DETECTIONS["boxes"][1 - target])  # sorted by score: BOX first
+    assert res.grasps and res.grasps[0].collision == (target == 0)
+    if target == 1:
+        np.testing.assert_allclose(res.grasps[0].rect_px[:4], second_rect[:4], atol=1e-6)
+
+
+def test_target_choice_is_validated():
+    with pytest.raises(StackgraspError, match="target_choice"):
+        PipelineConfig(target_choice="random").validate()
+    with pytest.raises(StackgraspError, match="target_candidates"):
+        PipelineConfig(target_candidates=0).validate()

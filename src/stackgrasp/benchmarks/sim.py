@@ -10,8 +10,10 @@ the same piles for every perception mode, any number of trials or sizes, any wor
 
 Perception (``--perception``): ``models`` (both learned stages), ``oracle-detection`` (the true
 top-layer objects, learned grasps), ``oracle`` (true objects and the simulator's validated
-grasps), :mod:`stackgrasp.loop.oracle`. ``--collision-aware``: the pipeline's
-``collision_aware`` (``on`` = ``rank``: grasps whose finger zones collide go last).
+grasps), :mod:`stackgrasp.loop.oracle`. ``--collision-aware``
+(:data:`stackgrasp.loop.demo.COLLISION_CHOICES`): ``on`` ranks grasps whose fingers or palm
+collide last and prefers the best-scored of the first three detections whose best grasp is
+clear; ``rank`` / ``reject`` act on the grasps of the best-scored detection only.
 ``--depth-rule`` and ``--clearance``: the pipeline's ``depth_rule`` (``corners``, the paper's,
 ``centre`` or ``top``) and ``surface_clearance_m`` (how far above the surface the corners rule
 finds the TCP stops), so the table can say which depth rule works best.
@@ -78,7 +80,6 @@ __all__ = [
     "trial_seed",
 ]
 
-COLLISION_CHOICES = {"off": "off", "on": "rank", "rank": "rank", "reject": "reject"}
 METRIC_KEYS = ("trials", "detection_success", "hgsr", "declutter_rate", "grasp_success_per_attempt",
                "erroneous_touches_per_attempt", "attempts", "perception_ms")
 
@@ -163,8 +164,6 @@ class SimBenchConfig:
             raise StackgraspError(f"--trials: expected at least 1 trial per pile size, got {self.trials}")
         if self.perception not in PERCEPTIONS:
             raise StackgraspError(f"--perception: expected one of {', '.join(PERCEPTIONS)}, got {self.perception!r}")
-        if self.collision_aware not in COLLISION_CHOICES:
-            raise StackgraspError(f"--collision-aware: expected on or off (or reject / rank), got {self.collision_aware!r}")
         if self.seed < 0:
             raise StackgraspError(f"--seed: expected a whole number >= 0, got {self.seed}")
         if self.max_consecutive_failures < 1:
@@ -177,7 +176,7 @@ class SimBenchConfig:
     def pipeline_config(self):
         from stackgrasp.loop.demo import pipeline_config
 
-        return pipeline_config(COLLISION_CHOICES[self.collision_aware], self.depth_rule, self.clearance)
+        return pipeline_config(self.collision_aware, self.depth_rule, self.clearance)
 
     def identity(self) -> dict[str, Any]:
         """What a trial's result depends on (compared on resume): all but sizes, trials, paths and notes,
@@ -187,7 +186,6 @@ class SimBenchConfig:
         d = asdict(self)
         for k in ("sizes", "trials", "detector_weights", "grasp_weights", "notes", "save_frames"):
             d.pop(k)
-        d["collision_aware"] = COLLISION_CHOICES[self.collision_aware]
         cell = SimCellConfig()
         d["cell"] = {"motion": asdict(cell.motion), "remove_settled": cell.remove_settled, "kinematic_transfers": cell.kinematic_transfers}
         return d

@@ -194,7 +194,7 @@ def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int,
 @click.option("--perception", type=click.Choice(["models", "oracle-detection", "oracle"]), default="models", show_default=True,
               help="models: both learned stages; oracle-detection: true top objects + learned grasps; oracle: also validated grasps.")
 @click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="off", show_default=True,
-              help="Rank down (on = rank) or reject grasps whose finger landing zones hold something higher.")
+              help="on: colliding grasps (fingers or palm landing on something higher) go last and a detection whose best grasp is clear is preferred; rank / reject: act on the grasps only; off: only report.")
 @click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
               help="Grasp depth rule of the pipeline (corners: the paper's).")
 @click.option("--clearance", default=0.005, show_default=True, type=float,

@@ -70,8 +70,8 @@ def predict_grasp(image: Path, weights: Path, out_png: Path, depth: Path | None,
               help="Stage-2 checkpoint [default: models/sim-grasp.pt].")
 @click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
               help="How the grasp depth is read: the paper's rectangle corners, the centre, or the object's top.")
-@click.option("--collision-aware", type=click.Choice(["off", "reject", "rank"]), default="off", show_default=True,
-              help="Finger landing-zone check: only report, drop colliding grasps, or rank them last.")
+@click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="off", show_default=True,
+              help="on: colliding grasps (fingers or palm landing on something higher) go last and a detection whose best grasp is clear is preferred; rank / reject: act on the grasps only; off: only report.")
 @click.option("--top-k", default=5, show_default=True, type=click.IntRange(min=1), help="Grasps to draw (best first).")
 @click.option("--threads", default=0, type=click.IntRange(min=0), help="torch intra-op threads (0: leave as is).")
 def predict_scene(rgb: Path, depth_path: Path, intrinsics_path: Path, pose_path: Path | None, out_png: Path,
@@ -89,7 +89,10 @@ def predict_scene(rgb: Path, depth_path: Path, intrinsics_path: Path, pose_path:
     if threads:
         torch.set_num_threads(threads)
     frame = read_frame(rgb, depth_path, intrinsics_path, pose_path)
-    cfg = PipelineConfig(depth_rule=depth_rule, collision_aware=collision_aware, max_grasps=max(top_k, 10))
+    from stackgrasp.loop.demo import COLLISION_CHOICES
+
+    grasps_mode, target_choice = COLLISION_CHOICES[collision_aware]
+    cfg = PipelineConfig(depth_rule=depth_rule, collision_aware=grasps_mode, target_choice=target_choice, max_grasps=max(top_k, 10))
     pipe = load_pipeline(detector_weights, grasp_weights, cfg)
     res = pipe(frame.rgb, frame.depth, frame.intrinsics, frame.T_base_cam)
     save_rgb(out_png, draw_result(frame.rgb, res, frame.intrinsics, cfg, top_k))

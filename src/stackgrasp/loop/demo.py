@@ -54,15 +54,27 @@ MAX_CLEARANCE = 0.1
 """Largest ``--clearance`` accepted (metres): beyond it the fingertips stop above most objects."""
 
 
+COLLISION_CHOICES: dict[str, tuple[str, str]] = {
+    "off": ("off", "score"), "on": ("rank", "clear"), "rank": ("rank", "score"), "reject": ("reject", "score"),
+}
+"""``--collision-aware`` -> the pipeline's ``(collision_aware, target_choice)``: ``on`` ranks colliding grasps
+last *and* prefers a target whose best grasp is clear; ``rank`` / ``reject`` act on the grasps only."""
+
+
 def pipeline_config(collision_aware: str = "off", depth_rule: str = "corners", clearance: float = 0.005) -> PipelineConfig:
     """The pipeline settings the demo, ``run sim`` and ``bench sim`` expose, checked (one-line :class:`StackgraspError`).
 
-    ``clearance`` is the corners rule's ``surface_clearance_m`` (metres, in ``[0, MAX_CLEARANCE)``).
+    ``collision_aware``: a key of :data:`COLLISION_CHOICES`. ``clearance`` is the corners rule's
+    ``surface_clearance_m`` (metres, in ``[0, MAX_CLEARANCE)``).
     """
+    if collision_aware not in COLLISION_CHOICES:
+        raise StackgraspError(f"--collision-aware: expected one of {', '.join(COLLISION_CHOICES)}, got {collision_aware!r}")
+    grasps, target = COLLISION_CHOICES[collision_aware]
     if isinstance(clearance, bool) or not isinstance(clearance, (int, float)) or not (0.0 <= clearance < MAX_CLEARANCE):
         raise StackgraspError(f"--clearance: expected metres in [0, {MAX_CLEARANCE:g}), got {clearance!r}")
     try:
-        return PipelineConfig(depth_rule=depth_rule, collision_aware=collision_aware, surface_clearance_m=float(clearance)).validate()
+        return PipelineConfig(depth_rule=depth_rule, collision_aware=grasps, target_choice=target,
+                              surface_clearance_m=float(clearance)).validate()
     except StackgraspError as err:
         raise StackgraspError(f"pipeline settings: {err}") from None
 

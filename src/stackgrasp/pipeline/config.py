@@ -10,7 +10,9 @@ from stackgrasp.errors import StackgraspError
 from stackgrasp.pipeline.collision import COLLISION_MODES
 from stackgrasp.pipeline.depth import DEPTH_RULES
 
-__all__ = ["PipelineConfig"]
+__all__ = ["TARGET_CHOICES", "PipelineConfig"]
+
+TARGET_CHOICES = ("score", "clear")
 
 
 @dataclass
@@ -20,6 +22,10 @@ class PipelineConfig:
     Attributes:
         depth_rule: ``corners`` (the paper's) | ``centre`` | ``top`` (:mod:`~stackgrasp.pipeline.depth`).
         collision_aware: ``off`` | ``reject`` | ``rank`` (:mod:`~stackgrasp.pipeline.collision`).
+        target_choice: ``score`` (the paper's: the best-scored detection) | ``clear`` (the
+            best-scored of the first ``target_candidates`` whose best grasp is free of
+            collisions, else the best-scored: :mod:`~stackgrasp.pipeline.pipeline`).
+        target_candidates: how many detections ``clear`` may run stage 2 on.
         stroke_m: the gripper's widest opening (2F-85: 0.085 m); openings are clamped to it.
         finger_width_m, finger_thickness_m: finger pad size across / along the closing direction.
         zone_width: landing-zone width from the ``gripper`` (``finger_width_m``) or the ``rect``'s ``h``.
@@ -50,6 +56,8 @@ class PipelineConfig:
 
     depth_rule: str = "corners"
     collision_aware: str = "off"
+    target_choice: str = "score"
+    target_candidates: int = 3
     stroke_m: float = 0.085
     finger_width_m: float = 0.022
     finger_thickness_m: float = 0.008
@@ -77,6 +85,10 @@ class PipelineConfig:
             raise StackgraspError(f"depth_rule must be one of {', '.join(DEPTH_RULES)}, got {self.depth_rule!r}")
         if self.collision_aware not in COLLISION_MODES:
             raise StackgraspError(f"collision_aware must be one of {', '.join(COLLISION_MODES)}, got {self.collision_aware!r}")
+        if self.target_choice not in TARGET_CHOICES:
+            raise StackgraspError(f"target_choice must be one of {', '.join(TARGET_CHOICES)}, got {self.target_choice!r}")
+        if isinstance(self.target_candidates, bool) or not isinstance(self.target_candidates, int) or self.target_candidates < 1:
+            raise StackgraspError(f"target_candidates must be a whole number >= 1, got {self.target_candidates!r}")
         if self.zone_width not in ("gripper", "rect"):
             raise StackgraspError(f"zone_width must be 'gripper' or 'rect', got {self.zone_width!r}")
         for name in ("stroke_m", "finger_width_m", "finger_thickness_m", "target_dilation", "crop_min_side"):

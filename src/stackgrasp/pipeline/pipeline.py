@@ -5,7 +5,11 @@ Steps (the paper's Algorithm 1 up to the robot motion, DESIGN.md 8):
 1. **stage 1** -- the top-layer object detector on the RGB image
    (:func:`~stackgrasp.models.detection.inference.predict_objects`), or detections given by the
    caller (oracle perception). Detections are sorted by score; the **target** is the first
-   (highest score, as in the paper); no detection -> no target, no grasps.
+   (highest score, as in the paper); no detection -> no target, no grasps. With
+   ``target_choice='clear'`` (collision-aware target choice) steps 2-4 run on the detections in
+   score order, at most ``target_candidates`` of them, and the target is the first whose best
+   grasp is free of collisions (:mod:`~stackgrasp.pipeline.collision`); when none is, the first
+   detection stays the target. Tie-break: score order (the detector's own for equal scores).
 2. **crop** -- the target's square crop at the grasp model's input size and channels
    (:func:`~stackgrasp.data.crop.crop_object`, the function that also made its training crops).
 3. **stage 2** -- the grasp model on the crop as it is (the crop already is the model input:
@@ -20,7 +24,8 @@ Steps (the paper's Algorithm 1 up to the robot motion, DESIGN.md 8):
    collision-aware order (:mod:`~stackgrasp.pipeline.collision`), at most ``max_grasps``.
 
 ``too_wide`` grasps are kept in place (flagged): the caller decides whether to try them.
-``timings_ms`` holds ``stage1, crop, stage2, depth_3d, total`` (``time.perf_counter``).
+``timings_ms`` holds ``stage1, crop, stage2, depth_3d, total`` (``time.perf_counter``; the
+steps summed over the targets tried); ``counts['targets_tried']`` says how many were.
 """
 
 from __future__ import annotations
@@ -317,26 +322,43 @@ class GraspPipeline:
         t = time.perf_counter()
         det = self.detect(rgb) if detections is None else _check_detections(detections)
         times["stage1"] = time.perf_counter() - t
-        counts = dict.fromkeys(("candidates", "off_target", "no_depth", "collisions", "rejected", "kept"), 0)
+        counts = dict.fromkeys(("candidates", "off_target", "no_depth", "collisions", "rejected", "kept", "targets_tried"), 0)
         result = PipelineResult(det, self.class_names, None, [], times, counts)
-        if len(det["scores"]) == 0:
+        n = len(det["scores"])
+        if n == 0:
             return self._finish(result, t0)
-        result.target = 0
-        box = result.target_box
-        t = time.perf_counter()
-        result.crop = self.crop(rgb, depth, box)
-        times["crop"] = time.perf_counter() - t
-        t = time.perf_counter()
-        rects, scores = self.grasps_in_crop(result.crop)
-        result.candidates = {"rects": rects, "scores": scores}
-        on = points_in_rbox(rects[:, :2], box, self.config.target_dilation)
-        counts["candidates"], counts["off_target"] = len(rects), int((~on).sum())
-        times["stage2"] = time.perf_counter() - t
-        t = time.perf_counter()
-        result.grasps, lift_counts = self._lift(rects[on], scores[on], depth, intrinsics, T, box)
-        counts.update(lift_counts)
-        times["depth_3d"] = time.perf_counter() - t
+        tries = min(n, self.config.target_candidates) if self.config.target_choice == "clear" else 1
+        first = None
+        for k in range(tries):
+            trial = self._on_target(rgb, depth, intrinsics, T, det, k, times)
+            counts["targets_tried"] = k + 1
+            first = first or trial
+            if trial[0] and not trial[0][0].collision:
+                break
+        else:
+            trial = first
+        grasps, crop, candidates, target_counts, k = trial
+        result.target, result.grasps, result.crop, result.candidates = k, grasps, crop, candidates
+        counts.update(target_counts)
         return self._finish(result, t0)
+
+    def _on_target(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: Pinhole, T: np.ndarray, det: dict[str, np.ndarray],
+                   k: int, times: dict[str, float]) -> tuple[list[Grasp3D], ObjectCrop, dict[str, np.ndarray], dict[str, int], int]:
+        """Steps 2-4 on detection ``k``: (grasps, crop, candidates, counts, k); adds to ``times``."""
+        box = np.asarray(det["boxes"][k], dtype=np.float64)
+        t = time.perf_counter()
+        crop = self.crop(rgb, depth, box)
+        times["crop"] += time.perf_counter() - t
+        t = time.perf_counter()
+        rects, scores = self.grasps_in_crop(crop)
+        on = points_in_rbox(rects[:, :2], box, self.config.target_dilation)
+        counts = {"candidates": len(rects), "off_target": int((~on).sum())}
+        times["stage2"] += time.perf_counter() - t
+        t = time.perf_counter()
+        grasps, lift_counts = self._lift(rects[on], scores[on], depth, intrinsics, T, box)
+        counts.update(lift_counts)
+        times["depth_3d"] += time.perf_counter() - t
+        return grasps, crop, {"rects": rects, "scores": scores}, counts, k
 
     @staticmethod
     def _finish(result: PipelineResult, t0: float) -> PipelineResult:
