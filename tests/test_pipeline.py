@@ -445,3 +445,10 @@ def test_target_choice_is_validated():
         PipelineConfig(target_choice="random").validate()
     with pytest.raises(StackgraspError, match="target_candidates"):
         PipelineConfig(target_candidates=0).validate()
+
+
+def test_detector_tta_views_are_checked_and_kept_as_a_tuple():
+    assert PipelineConfig(detector_tta=["identity", "rot90"]).validate().detector_tta == ("identity", "rot90")
+    assert PipelineConfig.from_dict({"detector_tta": ["hflip"]}).detector_tta == ("hflip",)
+    with pytest.raises(StackgraspError, match="unknown test-time augmentation"):
+        PipelineConfig(detector_tta=("spin",)).validate()

@@ -48,6 +48,9 @@ class PipelineConfig:
             ``h`` times this factor.
         max_grasps: at most this many grasps in the result (best first; 0 = all).
         detector_conf_threshold: stage-1 score threshold (``None``: the detector's own).
+        detector_tta: stage-1 test-time augmentation: ``None`` (one view) or view names of
+            :data:`~stackgrasp.models.detection.tta.D4_VIEWS` whose detections are fused (each
+            view costs one more stage-1 forward).
         stage2_pre_nms_top_k: best stage-2 anchors decoded and passed to its rotated NMS
             (``None``: the grasp model's own ``pre_nms_top_k``). The top grasp never depends on
             it; the NMS cost grows with its square (100 candidates cost ~10-20 ms on one CPU thread).
@@ -76,6 +79,7 @@ class PipelineConfig:
     target_dilation: float = 1.15
     max_grasps: int = 10
     detector_conf_threshold: float | None = None
+    detector_tta: tuple[str, ...] | None = None
     stage2_pre_nms_top_k: int | None = None
     rigid_tolerance: float = 1e-4
 
@@ -85,6 +89,10 @@ class PipelineConfig:
             raise StackgraspError(f"depth_rule must be one of {', '.join(DEPTH_RULES)}, got {self.depth_rule!r}")
         if self.collision_aware not in COLLISION_MODES:
             raise StackgraspError(f"collision_aware must be one of {', '.join(COLLISION_MODES)}, got {self.collision_aware!r}")
+        if self.detector_tta is not None:
+            from stackgrasp.models.detection.tta import check_views
+
+            self.detector_tta = check_views(self.detector_tta)
         if self.target_choice not in TARGET_CHOICES:
             raise StackgraspError(f"target_choice must be one of {', '.join(TARGET_CHOICES)}, got {self.target_choice!r}")
         if isinstance(self.target_candidates, bool) or not isinstance(self.target_candidates, int) or self.target_candidates < 1:

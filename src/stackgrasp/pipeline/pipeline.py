@@ -235,7 +235,8 @@ class GraspPipeline:
         """Stage 1 on an ``(H, W, 3)`` uint8 RGB frame: detections best first (source pixels)."""
         if self.detector is None:
             raise StackgraspError("this pipeline has no detector: pass detections=")
-        return predict_objects(self.detector, [rgb], device=self.device, conf_threshold=self.config.detector_conf_threshold)[0]
+        return predict_objects(self.detector, [rgb], device=self.device, conf_threshold=self.config.detector_conf_threshold,
+                               tta=self.config.detector_tta)[0]
 
     def crop(self, rgb: np.ndarray, depth: np.ndarray, box: np.ndarray) -> ObjectCrop:
         """The stage-2 crop of the object ``box`` ``(5,)`` at the grasp model's input size and channels."""
