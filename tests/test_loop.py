@@ -651,7 +651,7 @@ class _OraclePipe:
     class_names = CLASSES
 
     def __init__(self, collision_aware="off"):
-        self.config = SimpleNamespace(collision_aware=collision_aware)
+        self.config = SimpleNamespace(collision_aware=collision_aware, avoid_iou=0.5)
 
     def lift_grasps(self, rects, scores, depth, intrinsics, T_base_cam, box):
         return [SimpleNamespace(rect_px=r.copy(), score=float(s)) for r, s in zip(rects, scores) if r[0] >= 0]
@@ -750,3 +750,51 @@ def test_failed_grasp_memory_config_is_validated():
         LoopConfig(failed_grasp_angle_deg=120.0)
     with pytest.raises(StackgraspError, match="failed_grasp_radius"):
         LoopConfig(failed_grasp_radius=-0.01)
+
+
+class AvoidingCell(FakeCell):
+    """A fake whose perception takes ``avoid_boxes``: it records them and puts avoided objects last."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.avoided: list[np.ndarray | None] = []
+
+    def __call__(self, rgb, depth, intrinsics, T_base_cam, avoid_boxes=None):
+        self.avoided.append(None if avoid_boxes is None else np.asarray(avoid_boxes))
+        if avoid_boxes is not None:  # the pipeline's rule, on the fake's objects
+            from stackgrasp.pipeline import target_order
+
+            objs = self.remaining()
+            order = target_order(np.array([o.rbox for o in objs]), avoid_boxes)
+            moved = [objs[k] for k in order]
+            rest = [o for o in self.objs if o not in objs]
+            self.objs = moved + rest
+        return super().__call__(rgb, depth, intrinsics, T_base_cam)
+
+
+@pytest.mark.parametrize("avoid", [True, False])
+def test_the_object_that_just_failed_is_tried_last_until_a_success(avoid):
+    cell = AvoidingCell(3, ["miss", "miss", "success", "success", "success"])
+    res = run(cell, avoid_failed_targets=avoid)
+    names = [r.target["name"] for r in res.rows if r.target]
+    if avoid:
+        assert cell.avoided[0] is None
+        np.testing.assert_allclose(cell.avoided[1], [res.rows[0].target["box"]])
+        np.testing.assert_allclose(cell.avoided[2], [res.rows[0].target["box"], res.rows[1].target["box"]])
+        assert cell.avoided[3] is None  # the success cleared them
+        assert names[0] != names[1] and names[2] not in names[:2]  # each failure moved on to another object
+    else:
+        assert all(a is None for a in cell.avoided) and names[0] == names[1] == names[2]
+    assert res.summary["declutter_rate"] == 1.0
+
+
+def test_target_order_puts_overlapping_boxes_last_keeping_the_order():
+    from stackgrasp.pipeline import target_order
+
+    boxes = np.array([[10.0, 10, 20, 10, 0], [50.0, 50, 20, 10, 0], [90.0, 90, 20, 10, 0]])
+    assert target_order(boxes, None) == [0, 1, 2]
+    assert target_order(boxes, np.zeros((0, 5))) == [0, 1, 2]
+    assert target_order(boxes, boxes[:1]) == [1, 2, 0]
+    assert target_order(boxes, np.array([[50.0, 51, 20, 10, 2], [11.0, 10, 20, 10, 0]])) == [2, 0, 1]
+    assert target_order(boxes, np.array([[50.0, 50, 20, 10, 90]])) == [0, 1, 2]  # IoU 1/3: not the same object
+    assert target_order(boxes, boxes) == [0, 1, 2]  # all avoided: the score order

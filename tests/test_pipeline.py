@@ -452,3 +452,13 @@ def test_detector_tta_views_are_checked_and_kept_as_a_tuple():
     assert PipelineConfig.from_dict({"detector_tta": ["hflip"]}).detector_tta == ("hflip",)
     with pytest.raises(StackgraspError, match="unknown test-time augmentation"):
         PipelineConfig(detector_tta=("spin",)).validate()
+
+
+def test_avoid_boxes_make_the_pipeline_choose_another_target():
+    rgb, depth = _scene()
+    pipe = _two_targets(np.array([30.0, 30.0, 20.0, 8.0, 90.0]))
+    res = pipe(rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS, avoid_boxes=BOX[None])
+    np.testing.assert_allclose(res.target_box, OTHER)
+    assert res.counts["targets_tried"] == 1
+    res = pipe(rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS, avoid_boxes=np.stack([BOX, OTHER]))
+    np.testing.assert_allclose(res.target_box, BOX)  # everything avoided: the best-scored

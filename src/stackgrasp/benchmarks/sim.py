@@ -3,8 +3,8 @@
 A *trial* is a fresh stacked pile of ``n`` objects (``SimCell.from_pile(n, trial_seed)``)
 cleared by the loop (:mod:`stackgrasp.loop`) until nothing is detected or a limit is hit
 (``2 n + 2`` attempts, 3 failures in a row); a grasp that failed is not repeated until the next
-success (``LoopConfig.avoid_failed_grasps``; ``--repeat-failed`` turns that off, as in the
-paper's Algorithm 1). Trial seeds come from
+success, and an object that failed is tried after the others (``LoopConfig.avoid_failed_grasps``,
+``avoid_failed_targets``; ``--repeat-failed`` turns both off, as in the paper's Algorithm 1). Trial seeds come from
 ``SeedSequence([seed, n, trial])``, so a pile depends on the seed, its size and its index only:
 the same piles for every perception mode, any number of trials or sizes, any worker count.
 
@@ -147,7 +147,7 @@ class SimBenchConfig:
     depth_rule: str = "corners"
     clearance: float = 0.005
     max_consecutive_failures: int = 3
-    avoid_failed_grasps: bool = True
+    avoid_failed: bool = True
     save_frames: bool = False
     models_sha: dict[str, str | None] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
@@ -225,7 +225,7 @@ def run_trial(cfg: SimBenchConfig, n: int, trial: int, out_dir: str | PathLike[s
     with SimCell.from_pile(n, seed) as cell:
         loop_cfg = LoopConfig.for_cell(cell.config.motion, max_attempts=default_max_attempts(n),
                                        max_consecutive_failures=cfg.max_consecutive_failures, save_frames=cfg.save_frames,
-                                       avoid_failed_grasps=cfg.avoid_failed_grasps)
+                                       avoid_failed_grasps=cfg.avoid_failed, avoid_failed_targets=cfg.avoid_failed)
         res = run_cell(cell, perception_for(cfg.perception, pipe, cell), loop_cfg, run_dir=Path(out_dir) / "runs" / f"n{n}" / f"t{trial:03d}",
                        overwrite=True, n_objects=n, run_info={"bench": cfg.identity(), "n": n, "trial": trial, "seed": seed})
     return {"n": n, "trial": trial, "seed": seed, **res.summary,

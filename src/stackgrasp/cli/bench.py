@@ -201,7 +201,7 @@ def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int,
               help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Benchmark seed (trial piles derive from it).")
 @click.option("--avoid-failed/--repeat-failed", "avoid_failed", default=True, show_default=True,
-              help="Skip grasps that repeat one that failed since the last success (--repeat-failed: the paper's loop).")
+              help="Skip grasps that repeat one that failed and try other objects before one that failed, until the next success (--repeat-failed: the paper's loop).")
 @click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
 @click.option("--grasp-weights", type=click.Path(dir_okay=False),
               help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
@@ -223,7 +223,7 @@ def bench_sim(objects: str, trials: int, workers: int, perception: str, collisio
         raise StackgraspError(f"--workers: expected at least 1, got {workers}")
     cfg = SimBenchConfig(sizes=parse_sizes(objects), trials=trials, perception=perception, collision_aware=collision_aware,
                          seed=seed, detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
-                         clearance=clearance, avoid_failed_grasps=avoid_failed, save_frames=save_frames).validate()
+                         clearance=clearance, avoid_failed=avoid_failed, save_frames=save_frames).validate()
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
     out = out_dir or f"runs/bench-sim/{perception}-collision-{collision_aware}-seed{seed}"
@@ -231,7 +231,7 @@ def bench_sim(objects: str, trials: int, workers: int, perception: str, collisio
     click.echo(markdown_table(report))
     c = report["config"]
     click.echo(f"perception {perception}, collision-aware {collision_aware}, depth rule {depth_rule} (clearance {clearance:g} m), "
-               f"{'failed grasps avoided' if avoid_failed else 'failed grasps repeated'}, seed {seed}; "
+               f"{'failures not repeated' if avoid_failed else 'failures repeated'}, seed {seed}; "
                f"{c['trials_run']} trials run, {c['trials_resumed']} resumed, {c['wall_s']:.0f} s on {workers} worker(s); results in {out}")
     if json_path:
         write_json_atomic(json_path, report)

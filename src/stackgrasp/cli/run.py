@@ -30,7 +30,7 @@ def run_group() -> None:
 @click.option("--max-attempts", type=click.IntRange(min=1), help="Attempt limit [default: 2 * objects + 2].")
 @click.option("--max-failures", default=3, show_default=True, type=click.IntRange(min=1), help="Consecutive failed attempts that stop the loop.")
 @click.option("--avoid-failed/--repeat-failed", "avoid_failed", default=True, show_default=True,
-              help="Skip grasps that repeat one that failed since the last success (--repeat-failed: the paper's loop).")
+              help="Skip grasps that repeat one that failed and try other objects before one that failed, until the next success (--repeat-failed: the paper's loop).")
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write an annotated frame per step.")
 @click.option("--threads", default=1, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
 def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,
@@ -51,7 +51,7 @@ def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_
     parse_sizes(str(n_objects))
     cfg = SimBenchConfig(sizes=(n_objects,), trials=1, perception=perception, collision_aware=collision_aware, seed=seed,
                          detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
-                         clearance=clearance, avoid_failed_grasps=avoid_failed).validate()
+                         clearance=clearance, avoid_failed=avoid_failed).validate()
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
     pipe = load_pipeline(cfg.detector_weights, cfg.grasp_weights, cfg.pipeline_config())
@@ -59,7 +59,7 @@ def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_
         perceive = perception_for(perception, pipe, cell)
         loop_cfg = LoopConfig.for_cell(cell.config.motion, max_attempts=max_attempts or default_max_attempts(n_objects),
                                        max_consecutive_failures=max_failures, save_overlays=overlays,
-                                       avoid_failed_grasps=avoid_failed)
+                                       avoid_failed_grasps=avoid_failed, avoid_failed_targets=avoid_failed)
         res = run_cell(cell, perceive, loop_cfg, run_dir=out_dir, n_objects=n_objects,
                        run_info={"command": "run sim", **cfg.to_json()}, on_step=lambda r: click.echo(format_step(r)))
     click.echo(json.dumps(res.summary, indent=1))

@@ -40,6 +40,7 @@ import numpy as np
 from stackgrasp.errors import StackgraspError
 from stackgrasp.loop.referee import TruthLabelLike
 from stackgrasp.pipeline import GraspPipeline, PipelineResult
+from stackgrasp.pipeline.pipeline import target_order
 
 __all__ = ["PERCEPTIONS", "OracleDetection", "OracleGrasps", "oracle_detections", "perception_for"]
 
@@ -91,9 +92,10 @@ class OracleDetection:
     def __init__(self, pipeline: GraspPipeline, cell: _Truth) -> None:
         self.pipeline, self.cell = pipeline, cell
 
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: Any, T_base_cam: np.ndarray) -> PipelineResult:
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: Any, T_base_cam: np.ndarray,
+                 avoid_boxes: np.ndarray | None = None) -> PipelineResult:
         det, _ = oracle_detections(self.cell.frame_truth(), self.pipeline.class_names)
-        return self.pipeline(rgb, depth, intrinsics, T_base_cam, detections=det)
+        return self.pipeline(rgb, depth, intrinsics, T_base_cam, detections=det, avoid_boxes=avoid_boxes)
 
 
 def _take_first(det: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
@@ -131,7 +133,8 @@ class OracleGrasps:
         rects = np.asarray(self.cell.validated_grasps(body), np.float64).reshape(-1, 5)
         return rects, lift(rects)
 
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: Any, T_base_cam: np.ndarray) -> PipelineResult:
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: Any, T_base_cam: np.ndarray,
+                 avoid_boxes: np.ndarray | None = None) -> PipelineResult:
         t0 = time.perf_counter()
         det, bodies = oracle_detections(self.cell.frame_truth(), self.pipeline.class_names)
         times = {"stage1": 0.0, "crop": 0.0, "stage2": 0.0, "depth_3d": 0.0}
@@ -139,8 +142,8 @@ class OracleGrasps:
             return PipelineResult(det, list(self.pipeline.class_names), None, [], {**times, "total": 1e3 * (time.perf_counter() - t0)})
         k, rects, grasps = 0, np.zeros((0, 5)), []
         self._lift_ms = 0.0
-        for i, body in enumerate(bodies):
-            rects, grasps = self._grasps(body, depth, intrinsics, T_base_cam, det["boxes"][i])
+        for i in target_order(det["boxes"], avoid_boxes, self.pipeline.config.avoid_iou):
+            rects, grasps = self._grasps(bodies[i], depth, intrinsics, T_base_cam, det["boxes"][i])
             if len(rects):
                 k = i
                 break

@@ -26,6 +26,13 @@ is the first candidate from rank ``grasp_rank`` on that repeats none; when every
 repeats one, the best from ``grasp_rank`` on is executed anyway (the object may have moved less
 than the radius). The row's ``grasp`` says ``skipped_repeats``. A success clears the memory.
 
+Failed objects wait their turn (``avoid_failed_targets``). A second try on the object that just
+failed rarely works (26 % in the simulated Table 5, against 80 % for another object), so the
+target boxes of the failed attempts since the last success go to the perception as
+``avoid_boxes``: the pipeline tries every other detection first
+(:func:`~stackgrasp.pipeline.pipeline.target_order`) and comes back to them when nothing else
+is left. A perception that does not take ``avoid_boxes`` is called without it.
+
 Speeds: empty transfers at ``speed`` / ``acceleration`` (the cell's limits), the moves that
 carry what the gripper closed on (the lift after its start, the carry) at ``speed`` /
 ``carry_acceleration``, the end of the descent and the start of the lift at ``approach_speed`` /
@@ -93,7 +100,9 @@ class Perception(Protocol):
     The result needs ``detections`` (``boxes``/``scores``/``labels``), ``class_names``,
     ``target`` (index or ``None``), ``grasps`` (best first, each with ``rect_px``, ``score``,
     ``T_base_grasp``, ``T_cam_grasp``, ``opening_m``, ``depth_m``, ``depth_rule``, ``too_wide``,
-    ``collision``, ``clearance_m``) and ``timings_ms``.
+    ``collision``, ``clearance_m``) and ``timings_ms``. A perception may also take the keyword
+    ``avoid_boxes`` (``(m, 5)`` image boxes of objects that just failed, to try last), as the
+    pipeline and the oracles do; the loop passes it only to those that take it.
     """
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_cam: np.ndarray) -> Any: ...
@@ -132,6 +141,8 @@ class LoopConfig:
             success (module docstring).
         failed_grasp_radius: metres between TCPs within which a candidate repeats a failed grasp.
         failed_grasp_angle_deg: degrees between closing directions (modulo 180) within which it does.
+        avoid_failed_targets: pass the target boxes of the failed attempts since the last success
+            to the perception as ``avoid_boxes`` (module docstring).
         match_iou: least IoU for the referee to identify the target object.
         detection_iou: IoU above which a target counts as correctly detected (Table 5: 0.5).
         truth_every_step: ask the referee for the full truth (top-layer test) at every step, not
@@ -157,6 +168,7 @@ class LoopConfig:
     avoid_failed_grasps: bool = True
     failed_grasp_radius: float = 0.015
     failed_grasp_angle_deg: float = 20.0
+    avoid_failed_targets: bool = True
     match_iou: float = 0.25
     detection_iou: float = 0.5
     truth_every_step: bool = False
@@ -241,6 +253,7 @@ class _Ctx:
     motion_s: float = 0.0
     last_rgb: np.ndarray | None = None
     failed: list[np.ndarray] = field(default_factory=list)  # T_base_grasp of failed grasps since the last success
+    failed_boxes: list[np.ndarray] = field(default_factory=list)  # target boxes (image px) of failed attempts since then
 
     def phase(self, name: str) -> None:
         if self.referee is not None:
@@ -306,6 +319,16 @@ def _frame_labels(ctx: _Ctx, index: int) -> list[Any]:
     return list(boxes())
 
 
+def _takes_avoid_boxes(perceive: Any) -> bool:
+    import inspect
+
+    try:
+        params = inspect.signature(perceive).parameters
+    except (TypeError, ValueError):
+        return False
+    return "avoid_boxes" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+
+
 def _observe(ctx: _Ctx, moves: dict[str, bool], index: int) -> _Observation:
     ctx.phase("observe")
     moves["observe"] = ctx.move(ctx.observation_pose)
@@ -316,7 +339,10 @@ def _observe(ctx: _Ctx, moves: dict[str, bool], index: int) -> _Observation:
     T_base_cam = ctx.arm.pose() @ ctx.T_hand_eye
     truth = _frame_labels(ctx, index)
     before = list(ctx.referee.object_states()) if ctx.referee is not None else []
-    result = ctx.perceive(frame.rgb, frame.depth, frame.intrinsics, T_base_cam)
+    if ctx.cfg.avoid_failed_targets and ctx.failed_boxes and _takes_avoid_boxes(ctx.perceive):
+        result = ctx.perceive(frame.rgb, frame.depth, frame.intrinsics, T_base_cam, avoid_boxes=np.stack(ctx.failed_boxes))
+    else:
+        result = ctx.perceive(frame.rgb, frame.depth, frame.intrinsics, T_base_cam)
     return _Observation(frame, T_base_cam, result, truth, before, capture_ms)
 
 
@@ -484,8 +510,11 @@ def _step(ctx: _Ctx, index: int, attempt: int) -> AttemptRecord:
         _referee_verdict(ctx, rec, obs, target, lifted, holding_close, executed)
     if rec.outcome == "success":
         ctx.failed.clear()
-    elif rec.grasp is not None:
-        ctx.failed.append(np.asarray(grasp.T_base_grasp, dtype=np.float64))
+        ctx.failed_boxes.clear()
+    else:
+        if rec.grasp is not None:
+            ctx.failed.append(np.asarray(grasp.T_base_grasp, dtype=np.float64))
+        ctx.failed_boxes.append(np.asarray(rec.target["box"], dtype=np.float64))
     rec.timings_ms = {
         "capture": round(obs.capture_ms, 3),
         "perception": _timings_json(res.timings_ms),

@@ -22,7 +22,7 @@ Usage::
 from stackgrasp.pipeline.config import PipelineConfig
 from stackgrasp.pipeline.frames import check_rigid
 from stackgrasp.pipeline.models import default_weights, resolve_weights
-from stackgrasp.pipeline.pipeline import Grasp3D, GraspPipeline, PipelineResult, load_pipeline
+from stackgrasp.pipeline.pipeline import Grasp3D, GraspPipeline, PipelineResult, load_pipeline, target_order
 
 __all__ = [
     "Grasp3D",
@@ -33,4 +33,5 @@ __all__ = [
     "default_weights",
     "load_pipeline",
     "resolve_weights",
+    "target_order",
 ]

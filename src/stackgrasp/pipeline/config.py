@@ -26,6 +26,8 @@ class PipelineConfig:
             best-scored of the first ``target_candidates`` whose best grasp is free of
             collisions, else the best-scored: :mod:`~stackgrasp.pipeline.pipeline`).
         target_candidates: how many detections ``clear`` may run stage 2 on.
+        avoid_iou: a detection overlapping one of the caller's ``avoid_boxes`` at a rotated IoU
+            above this is tried last (:mod:`~stackgrasp.pipeline.pipeline`).
         stroke_m: the gripper's widest opening (2F-85: 0.085 m); openings are clamped to it.
         finger_width_m, finger_thickness_m: finger pad size across / along the closing direction.
         zone_width: landing-zone width from the ``gripper`` (``finger_width_m``) or the ``rect``'s ``h``.
@@ -61,6 +63,7 @@ class PipelineConfig:
     collision_aware: str = "off"
     target_choice: str = "score"
     target_candidates: int = 3
+    avoid_iou: float = 0.5
     stroke_m: float = 0.085
     finger_width_m: float = 0.022
     finger_thickness_m: float = 0.008
@@ -97,6 +100,8 @@ class PipelineConfig:
             raise StackgraspError(f"target_choice must be one of {', '.join(TARGET_CHOICES)}, got {self.target_choice!r}")
         if isinstance(self.target_candidates, bool) or not isinstance(self.target_candidates, int) or self.target_candidates < 1:
             raise StackgraspError(f"target_candidates must be a whole number >= 1, got {self.target_candidates!r}")
+        if not 0.0 <= self.avoid_iou < 1.0:
+            raise StackgraspError(f"avoid_iou must be in [0, 1), got {self.avoid_iou}")
         if self.zone_width not in ("gripper", "rect"):
             raise StackgraspError(f"zone_width must be 'gripper' or 'rect', got {self.zone_width!r}")
         for name in ("stroke_m", "finger_width_m", "finger_thickness_m", "target_dilation", "crop_min_side"):

@@ -10,6 +10,9 @@ Steps (the paper's Algorithm 1 up to the robot motion, DESIGN.md 8):
    score order, at most ``target_candidates`` of them, and the target is the first whose best
    grasp is free of collisions (:mod:`~stackgrasp.pipeline.collision`); when none is, the first
    detection stays the target. Tie-break: score order (the detector's own for equal scores).
+   ``avoid_boxes`` (the loop's objects that just failed): detections overlapping one of them
+   at rotated IoU > ``avoid_iou`` are tried after all others (still in score order among
+   themselves); when every detection overlaps one, the order is the score order.
 2. **crop** -- the target's square crop at the grasp model's input size and channels
    (:func:`~stackgrasp.data.crop.crop_object`, the function that also made its training crops).
 3. **stage 2** -- the grasp model on the crop as it is (the crop already is the model input:
@@ -52,7 +55,7 @@ from stackgrasp.pipeline.depth import grasp_depths, points_in_rbox
 from stackgrasp.pipeline.frames import Pinhole, check_rigid, grasp_poses, metres_per_pixel
 from stackgrasp.pipeline.models import load_detector, load_grasp_detector
 
-__all__ = ["Grasp3D", "GraspPipeline", "PipelineResult", "load_pipeline"]
+__all__ = ["Grasp3D", "GraspPipeline", "PipelineResult", "load_pipeline", "target_order"]
 
 STEPS = ("stage1", "crop", "stage2", "depth_3d", "total")
 
@@ -303,7 +306,7 @@ class GraspPipeline:
     # ---------------------------------------------------------------------- the whole
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: Pinhole, T_base_cam: np.ndarray,
-                 detections: dict[str, Any] | None = None) -> PipelineResult:
+                 detections: dict[str, Any] | None = None, avoid_boxes: np.ndarray | None = None) -> PipelineResult:
         """Run the pipeline on one frame.
 
         Args:
@@ -312,6 +315,7 @@ class GraspPipeline:
             intrinsics: the pinhole intrinsics of ``rgb`` (``fx, fy, cx, cy``; ``width, height`` checked).
             T_base_cam: ``(4, 4)`` the camera in the base frame (``T_base_hand @ T_hand_eye``).
             detections: stage-1 override ``{'boxes', 'scores', 'labels'}`` (oracle perception).
+            avoid_boxes: ``(m, 5)`` image boxes of objects to try last (module docstring, step 1).
 
         Raises:
             StackgraspError: bad shapes, intrinsics for another image size, a non-rigid pose.
@@ -330,9 +334,9 @@ class GraspPipeline:
             return self._finish(result, t0)
         tries = min(n, self.config.target_candidates) if self.config.target_choice == "clear" else 1
         first = None
-        for k in range(tries):
+        for k in target_order(det["boxes"], avoid_boxes, self.config.avoid_iou)[:tries]:
             trial = self._on_target(rgb, depth, intrinsics, T, det, k, times)
-            counts["targets_tried"] = k + 1
+            counts["targets_tried"] += 1
             first = first or trial
             if trial[0] and not trial[0][0].collision:
                 break
@@ -367,6 +371,22 @@ class GraspPipeline:
         result.timings_ms = {k: 1e3 * v for k, v in result.timings_ms.items()}
         result.counts["kept"] = len(result.grasps)
         return result
+
+
+def target_order(boxes: np.ndarray, avoid_boxes: np.ndarray | None, avoid_iou: float = 0.5) -> list[int]:
+    """Indices of ``boxes`` ``(n, 5)`` (best first) in the order targets are tried: those overlapping no box of
+    ``avoid_boxes`` ``(m, 5)`` at rotated IoU > ``avoid_iou`` first, then the rest; each group keeps its order."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+    idx = list(range(len(b)))
+    if avoid_boxes is None or len(b) == 0:
+        return idx
+    a = np.asarray(avoid_boxes, dtype=np.float64).reshape(-1, 5)
+    if len(a) == 0:
+        return idx
+    from stackgrasp.geometry import rbox_iou_fast
+
+    hit = (np.asarray(rbox_iou_fast(b, a)) > avoid_iou).any(1)
+    return [i for i in idx if not hit[i]] + [i for i in idx if hit[i]]
 
 
 def load_pipeline(detector_weights: str | PathLike[str] | None = None, grasp_weights: str | PathLike[str] | None = None,
