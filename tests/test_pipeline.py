@@ -462,3 +462,27 @@ def test_avoid_boxes_make_the_pipeline_choose_another_target():
     assert res.counts["targets_tried"] == 1
     res = pipe(rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS, avoid_boxes=np.stack([BOX, OTHER]))
     np.testing.assert_allclose(res.target_box, BOX)  # everything avoided: the best-scored
+
+
+def test_a_neighbour_inside_the_opening_is_a_sweep_collision():
+    from stackgrasp.pipeline.collision import sweep_clearance
+
+    rgb, depth = _scene()
+    pipe, _ = _pipeline(IMAGE_RECTS, SCORES)
+    rect = np.array([[132.0, 100.0, 40.0, 12.0, 90.0]])  # closing along image y: the opening spans y 80..120
+    assert not pipe.lift_grasps(rect, np.ones(1), depth, CAM, T_TOP_DOWN, BOX)[0].collision
+    depth[115:120, 125:136] = 0.58  # a 2 cm block between the bar (y 90..110) and the lower finger's landing zone (y 120..128)
+    g = pipe.lift_grasps(rect, np.ones(1), depth, CAM, T_TOP_DOWN, BOX)[0]
+    assert g.collision and g.clearance_m == pytest.approx(0.58 - 0.595, abs=1e-6)
+    z, opening = np.array([g.depth_m]), np.array([g.opening_m])
+    assert zone_clearance(depth, rect, z, opening, CAM)[0] > 0  # the landing zones alone see nothing
+    assert sweep_clearance(depth, rect, z, opening, CAM, BOX)[0] == pytest.approx(0.58 - 0.595, abs=1e-6)
+    # the target itself (inside its grown box) is no obstacle, and the check can be switched off
+    depth[115:120, 125:136] = 0.6
+    depth[90:111, 60:141] = 0.50
+    assert sweep_clearance(depth, rect, z, opening, CAM, BOX)[0] == pytest.approx(0.005, abs=1e-6)
+    depth[90:111, 60:141] = 0.57
+    depth[115:120, 125:136] = 0.58
+    assert pipe.lift_grasps(rect, np.ones(1), depth, CAM, T_TOP_DOWN, BOX)[0].collision
+    off = GraspPipeline(None, pipe.grasp_model, PipelineConfig(sweep_check=False), class_names=["bar", "other"])
+    assert not off.lift_grasps(rect, np.ones(1), depth, CAM, T_TOP_DOWN, BOX)[0].collision

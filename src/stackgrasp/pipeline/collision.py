@@ -13,8 +13,13 @@ the centre, across it ``finger width`` wide (all converted to pixels at the TCP 
 per zone. The **palm** (``palm_along_m`` along the closing direction by ``palm_across_m``
 across, centred on the grasp) comes down to ``finger_length`` above the fingertips, so in its
 footprint anything higher than ``Z - finger_length`` is hit as well (:func:`palm_clearance`,
-the same sampling). A grasp's clearance is the smallest of its two zones' and its palm's
-(without a finger length, of the zones only). ``clearance < -tolerance`` is a **collision**. A zone without a valid reading (holes, outside the image) says nothing: its
+the same sampling). Closing, each finger then **sweeps** inward from ``opening / 2`` towards
+the object: in the strip the fingers sweep (``finger width`` across, the opening along), every
+point off the target box (grown by ``target_dilation`` and ``target_margin_px``) must be no
+higher than the fingertips either, or the finger pushes a neighbour on its way in
+(:func:`sweep_clearance`; only with a target box). A grasp's clearance is the smallest of its
+two zones', its palm's and its sweep's (without a finger length, no palm; without a target box,
+no sweep). ``clearance < -tolerance`` is a **collision**. A zone without a valid reading (holes, outside the image) says nothing: its
 clearance is NaN and it does not count as a collision. Zones are sampled on a grid about one
 pixel apart (the same number of samples per zone for all grasps, so it is one NumPy gather).
 
@@ -30,7 +35,7 @@ import numpy as np
 from stackgrasp.pipeline.depth import sample_depth
 from stackgrasp.pipeline.frames import Pinhole, metres_per_pixel
 
-__all__ = ["COLLISION_MODES", "collision_order", "finger_zones", "palm_clearance", "zone_clearance"]
+__all__ = ["COLLISION_MODES", "collision_order", "finger_zones", "palm_clearance", "sweep_clearance", "zone_clearance"]
 
 COLLISION_MODES = ("off", "reject", "rank")
 
@@ -137,6 +142,39 @@ def palm_clearance(
     ok = np.isfinite(vals)
     lowest = np.where(ok.any(-1), np.min(np.where(ok, vals, np.inf), -1), np.nan)
     return lowest - z_palm
+
+
+def sweep_clearance(
+    depth: np.ndarray, rects: np.ndarray, z: np.ndarray, opening_m: np.ndarray, intr: Pinhole, target_box: np.ndarray,
+    finger_width_m: float = 0.022, target_dilation: float = 1.15, target_margin_px: float = 3.0,
+) -> np.ndarray:
+    """Clearance ``(k,)`` metres of the strip the closing fingers sweep, off the target, above the fingertips (module rule; NaN = unknown).
+
+    Args:
+        depth: ``(H, W)`` metres, 0 / NaN = missing.
+        rects: ``(k, 5)`` grasp rectangles in image pixels.
+        z: ``(k,)`` TCP (fingertip) depths in metres.
+        opening_m: ``(k,)`` the opening the gripper will use (metres).
+        target_box: ``(5,)`` the target's box (image px); points inside it grown by
+            ``target_dilation`` (scale) and ``target_margin_px`` (each side) belong to the target.
+    """
+    from stackgrasp.pipeline.depth import points_in_rbox, rect_samples
+
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    if len(r) == 0:
+        return np.zeros(0)
+    z = np.asarray(z, dtype=np.float64).reshape(-1)
+    strip = r.copy()
+    strip[:, 2] = np.asarray(opening_m, dtype=np.float64).reshape(-1) / metres_per_pixel(r[:, 4], z, intr)
+    strip[:, 3] = finger_width_m / metres_per_pixel(r[:, 4] + 90.0, z, intr)
+    strip[~np.isfinite(strip[:, 2:4]).all(1), 2:4] = 0.0
+    pts = rect_samples(strip)
+    grown = np.asarray(target_box, dtype=np.float64).reshape(5).copy()
+    grown[2:4] = grown[2:4] * target_dilation + 2 * target_margin_px
+    vals = np.where(points_in_rbox(pts, grown), np.nan, sample_depth(depth, pts))
+    ok = np.isfinite(vals)
+    lowest = np.where(ok.any(-1), np.min(np.where(ok, vals, np.inf), -1), np.nan)
+    return lowest - z
 
 
 def collision_order(collision: np.ndarray, mode: str) -> np.ndarray:

@@ -36,6 +36,8 @@ class PipelineConfig:
         finger_length_m: fingertips to the palm's underside (``None``: no palm check, no bite cap).
         palm_margin_m: the TCP goes at most ``finger_length_m - palm_margin_m`` below the object's
             top (the bite cap of :mod:`~stackgrasp.pipeline.depth`).
+        sweep_check: also check the strip the closing fingers sweep, off the target box
+            (:func:`~stackgrasp.pipeline.collision.sweep_clearance`).
         palm_along_m, palm_across_m: the palm's footprint along / across the closing direction.
             Defaults: the simulated gripper's (``GripperConfig``: 45 mm fingers, a 13 x 4 cm palm,
             the labels' 5 mm palm margin).
@@ -73,6 +75,7 @@ class PipelineConfig:
     palm_margin_m: float = 0.005
     palm_along_m: float = 0.13
     palm_across_m: float = 0.04
+    sweep_check: bool = True
     opening_margin_m: float = 0.0
     grasp_depth_m: float = 0.02
     surface_clearance_m: float = 0.005

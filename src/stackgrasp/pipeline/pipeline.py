@@ -49,7 +49,7 @@ from stackgrasp.errors import StackgraspError
 from stackgrasp.models.detection.inference import predict_objects
 from stackgrasp.models.detection.yolo import YOLOv3
 from stackgrasp.models.grasp.detector import GraspDetector
-from stackgrasp.pipeline.collision import collision_order, palm_clearance, zone_clearance
+from stackgrasp.pipeline.collision import collision_order, palm_clearance, sweep_clearance, zone_clearance
 from stackgrasp.pipeline.config import PipelineConfig
 from stackgrasp.pipeline.depth import grasp_depths, points_in_rbox
 from stackgrasp.pipeline.frames import Pinhole, check_rigid, grasp_poses, metres_per_pixel
@@ -288,6 +288,9 @@ class GraspPipeline:
         if cfg.finger_length_m is not None:
             palm = palm_clearance(depth, r, z, intr, cfg.finger_length_m, cfg.palm_along_m, cfg.palm_across_m)
             clearance = np.where(np.isfinite(palm) & ~(clearance <= palm), palm, clearance)  # the smaller; NaN says nothing
+        if target_box is not None and cfg.sweep_check:
+            sweep = sweep_clearance(depth, r, z, opening, intr, target_box, cfg.finger_width_m, cfg.target_dilation)
+            clearance = np.where(np.isfinite(sweep) & ~(clearance <= sweep), sweep, clearance)
         collision = np.isfinite(clearance) & (clearance < -cfg.collision_tolerance_m)
         order = collision_order(collision, cfg.collision_aware)
         counts["collisions"] = int(collision.sum())
