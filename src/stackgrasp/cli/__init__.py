@@ -38,7 +38,7 @@ def main() -> None:
 @click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
 @click.option("--grasp-weights", type=click.Path(dir_okay=False),
               help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
-@click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="off", show_default=True,
+@click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="on", show_default=True,
               help="on: colliding grasps (fingers or palm landing on something higher) go last and a detection whose best grasp is clear is preferred; rank / reject: act on the grasps only; off: only report.")
 @click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
               help="Grasp depth rule of the pipeline (corners: the paper's).")

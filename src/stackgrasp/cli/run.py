@@ -18,7 +18,7 @@ def run_group() -> None:
 @click.option("--seed", default=0, show_default=True, type=int, help="Pile seed (SimCell.from_pile).")
 @click.option("--perception", type=click.Choice(["models", "oracle-detection", "oracle"]), default="models", show_default=True,
               help="models: both learned stages; oracle-detection / oracle: the simulator's truth for stage 1 / both.")
-@click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="off", show_default=True,
+@click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="on", show_default=True,
               help="on: colliding grasps (fingers or palm landing on something higher) go last and a detection whose best grasp is clear is preferred; rank / reject: act on the grasps only; off: only report.")
 @click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
               help="Grasp depth rule of the pipeline (corners: the paper's).")

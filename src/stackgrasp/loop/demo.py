@@ -109,7 +109,7 @@ def run_demo(
     seed: int = 0,
     detector_weights: str | PathLike[str] | None = None,
     grasp_weights: str | PathLike[str] | None = None,
-    collision_aware: str = "off",
+    collision_aware: str = "on",
     echo: Callable[[str], None] = print,
     depth_rule: str = "corners",
     clearance: float = 0.005,

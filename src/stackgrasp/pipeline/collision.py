@@ -17,7 +17,8 @@ the same sampling). Closing, each finger then **sweeps** inward from ``opening /
 the object: in the strip the fingers sweep (``finger width`` across, the opening along), every
 point off the target box (grown by ``target_dilation`` and ``target_margin_px``) must be no
 higher than the fingertips either, or the finger pushes a neighbour on its way in
-(:func:`sweep_clearance`; only with a target box). A grasp's clearance is the smallest of its
+(:func:`sweep_clearance`; only with a target box). The palm footprint and the sweep strip are
+sampled every :data:`FOOTPRINT_STEP_PX` pixels, the landing zones every pixel. A grasp's clearance is the smallest of its
 two zones', its palm's and its sweep's (without a finger length, no palm; without a target box,
 no sweep). ``clearance < -tolerance`` is a **collision**. A zone without a valid reading (holes, outside the image) says nothing: its
 clearance is NaN and it does not count as a collision. Zones are sampled on a grid about one
@@ -38,6 +39,9 @@ from stackgrasp.pipeline.frames import Pinhole, metres_per_pixel
 __all__ = ["COLLISION_MODES", "collision_order", "finger_zones", "palm_clearance", "sweep_clearance", "zone_clearance"]
 
 COLLISION_MODES = ("off", "reject", "rank")
+FOOTPRINT_STEP_PX = 2.0
+"""Sample spacing (px) of the palm footprint and the sweep strip: anything that can stop the palm or be
+pushed by a closing finger is several pixels wide; the finger landing zones are sampled every pixel."""
 
 
 def _zone_geometry(
@@ -138,7 +142,7 @@ def palm_clearance(
     foot[:, 2] = palm_along_m / metres_per_pixel(r[:, 4], z_palm, intr)
     foot[:, 3] = palm_across_m / metres_per_pixel(r[:, 4] + 90.0, z_palm, intr)
     foot[~np.isfinite(foot[:, 2:4]).all(1), 2:4] = 0.0
-    vals = sample_depth(depth, rect_samples(foot))
+    vals = sample_depth(depth, rect_samples(foot, step=FOOTPRINT_STEP_PX))
     ok = np.isfinite(vals)
     lowest = np.where(ok.any(-1), np.min(np.where(ok, vals, np.inf), -1), np.nan)
     return lowest - z_palm
@@ -168,7 +172,7 @@ def sweep_clearance(
     strip[:, 2] = np.asarray(opening_m, dtype=np.float64).reshape(-1) / metres_per_pixel(r[:, 4], z, intr)
     strip[:, 3] = finger_width_m / metres_per_pixel(r[:, 4] + 90.0, z, intr)
     strip[~np.isfinite(strip[:, 2:4]).all(1), 2:4] = 0.0
-    pts = rect_samples(strip)
+    pts = rect_samples(strip, step=FOOTPRINT_STEP_PX)
     grown = np.asarray(target_box, dtype=np.float64).reshape(5).copy()
     grown[2:4] = grown[2:4] * target_dilation + 2 * target_margin_px
     vals = np.where(points_in_rbox(pts, grown), np.nan, sample_depth(depth, pts))

@@ -136,7 +136,10 @@ def corner_surface(depth: np.ndarray, rects: np.ndarray, radius: int = 2) -> tup
         return np.zeros(0), []
     corners = rbox_to_corners(r)  # (k, 4, 2)
     exact = sample_depth(depth, corners)
-    per_corner = np.where(np.isfinite(exact), exact, window_median(depth, corners, radius))
+    per_corner = exact.copy()
+    holes = ~np.isfinite(exact)
+    if holes.any():  # window medians only where a corner is a hole (the common case has none)
+        per_corner[holes] = window_median(depth, corners[holes], radius)
     n_exact = np.isfinite(exact).sum(1)
     n_any = np.isfinite(per_corner).sum(1)
     surface = _nan_reduce(np.nanmean, per_corner, 1)
