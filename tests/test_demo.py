@@ -89,3 +89,9 @@ def test_pipeline_config_checks_the_exposed_settings():
                      ({"depth_rule": "bottom"}, "depth_rule"), ({"collision_aware": "maybe"}, "collision-aware")):
         with pytest.raises(StackgraspError, match=what):
             D.pipeline_config(**kw)
+
+
+def test_the_cli_collision_choices_are_the_pipeline_mapping_keys():
+    from stackgrasp.cli.options import COLLISION_CHOICES
+
+    assert set(COLLISION_CHOICES) == set(D.COLLISION_CHOICES)

@@ -10,6 +10,7 @@ import sys
 
 import click
 
+from stackgrasp.cli.options import pipeline_options
 from stackgrasp import __version__
 from stackgrasp.errors import StackgraspError
 
@@ -38,12 +39,7 @@ def main() -> None:
 @click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
 @click.option("--grasp-weights", type=click.Path(dir_okay=False),
               help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
-@click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="on", show_default=True,
-              help="on: colliding grasps (fingers or palm landing on something higher) go last and a detection whose best grasp is clear is preferred; rank / reject: act on the grasps only; off: only report.")
-@click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
-              help="Grasp depth rule of the pipeline (corners: the paper's).")
-@click.option("--clearance", default=0.005, show_default=True, type=float,
-              help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m).")
+@pipeline_options("on")
 @click.option("--threads", default=2, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
 def demo(out_dir: str | None, n_objects: int, seed: int, detector_weights: str | None, grasp_weights: str | None,
          collision_aware: str, depth_rule: str, clearance: float, threads: int) -> None:

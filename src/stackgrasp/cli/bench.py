@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 
+from stackgrasp.cli.options import avoid_failed_option, pipeline_options
 from stackgrasp.utils.io import write_json_atomic
 
 
@@ -193,15 +194,9 @@ def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int,
 @click.option("--workers", default=2, show_default=True, type=int, help="Worker processes (the figures do not depend on it).")
 @click.option("--perception", type=click.Choice(["models", "oracle-detection", "oracle"]), default="models", show_default=True,
               help="models: both learned stages; oracle-detection: true top objects + learned grasps; oracle: also validated grasps.")
-@click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="off", show_default=True,
-              help="on: colliding grasps (fingers or palm landing on something higher) go last and a detection whose best grasp is clear is preferred; rank / reject: act on the grasps only; off: only report.")
-@click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
-              help="Grasp depth rule of the pipeline (corners: the paper's).")
-@click.option("--clearance", default=0.005, show_default=True, type=float,
-              help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m).")
+@pipeline_options("off")
 @click.option("--seed", default=0, show_default=True, type=int, help="Benchmark seed (trial piles derive from it).")
-@click.option("--avoid-failed/--repeat-failed", "avoid_failed", default=True, show_default=True,
-              help="Skip grasps that repeat one that failed and try other objects before one that failed, until the next success (--repeat-failed: the paper's loop).")
+@avoid_failed_option
 @click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
 @click.option("--grasp-weights", type=click.Path(dir_okay=False),
               help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")

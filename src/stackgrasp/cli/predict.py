@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from stackgrasp.cli.options import collision_aware_option
 from stackgrasp.utils.io import write_json_atomic
 
 
@@ -70,8 +71,7 @@ def predict_grasp(image: Path, weights: Path, out_png: Path, depth: Path | None,
               help="Stage-2 checkpoint [default: models/sim-grasp.pt].")
 @click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
               help="How the grasp depth is read: the paper's rectangle corners, the centre, or the object's top.")
-@click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="on", show_default=True,
-              help="on: colliding grasps (fingers or palm landing on something higher) go last and a detection whose best grasp is clear is preferred; rank / reject: act on the grasps only; off: only report.")
+@collision_aware_option("on")
 @click.option("--top-k", default=5, show_default=True, type=click.IntRange(min=1), help="Grasps to draw (best first).")
 @click.option("--threads", default=0, type=click.IntRange(min=0), help="torch intra-op threads (0: leave as is).")
 def predict_scene(rgb: Path, depth_path: Path, intrinsics_path: Path, pose_path: Path | None, out_png: Path,

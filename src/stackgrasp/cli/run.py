@@ -6,6 +6,8 @@ import json
 
 import click
 
+from stackgrasp.cli.options import avoid_failed_option, pipeline_options
+
 
 @click.group("run")
 def run_group() -> None:
@@ -18,19 +20,13 @@ def run_group() -> None:
 @click.option("--seed", default=0, show_default=True, type=int, help="Pile seed (SimCell.from_pile).")
 @click.option("--perception", type=click.Choice(["models", "oracle-detection", "oracle"]), default="models", show_default=True,
               help="models: both learned stages; oracle-detection / oracle: the simulator's truth for stage 1 / both.")
-@click.option("--collision-aware", type=click.Choice(["on", "off", "rank", "reject"]), default="on", show_default=True,
-              help="on: colliding grasps (fingers or palm landing on something higher) go last and a detection whose best grasp is clear is preferred; rank / reject: act on the grasps only; off: only report.")
-@click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
-              help="Grasp depth rule of the pipeline (corners: the paper's).")
-@click.option("--clearance", default=0.005, show_default=True, type=float,
-              help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m).")
+@pipeline_options("on")
 @click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
 @click.option("--grasp-weights", type=click.Path(dir_okay=False),
               help="Stage-2 checkpoint [default: models/sim-grasp.pt; models/cornell-rgd.pt while it does not exist].")
 @click.option("--max-attempts", type=click.IntRange(min=1), help="Attempt limit [default: 2 * objects + 2].")
 @click.option("--max-failures", default=3, show_default=True, type=click.IntRange(min=1), help="Consecutive failed attempts that stop the loop.")
-@click.option("--avoid-failed/--repeat-failed", "avoid_failed", default=True, show_default=True,
-              help="Skip grasps that repeat one that failed and try other objects before one that failed, until the next success (--repeat-failed: the paper's loop).")
+@avoid_failed_option
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write an annotated frame per step.")
 @click.option("--threads", default=1, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
 def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,

@@ -1,0 +1,44 @@
+"""Click options shared by the commands that run the pipeline (``demo``, ``run sim``, ``bench sim``, ``predict scene``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import click
+
+__all__ = ["avoid_failed_option", "collision_aware_option", "pipeline_options"]
+
+COLLISION_CHOICES = ("on", "off", "rank", "reject")
+"""The keys of :data:`stackgrasp.loop.demo.COLLISION_CHOICES` (not imported: the CLI starts without torch)."""
+
+
+def collision_aware_option(default: str) -> Callable[[Any], Any]:
+    return click.option(
+        "--collision-aware", type=click.Choice(list(COLLISION_CHOICES)), default=default, show_default=True,
+        help="on: colliding grasps (fingers or palm landing on something higher) go last and a detection whose best "
+             "grasp is clear is preferred; rank / reject: act on the grasps only; off: only report.")
+
+
+def pipeline_options(collision_default: str) -> Callable[[Any], Any]:
+    """``--collision-aware`` (default ``collision_default``), ``--depth-rule`` and ``--clearance``."""
+    options = (
+        collision_aware_option(collision_default),
+        click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
+                     help="Grasp depth rule of the pipeline (corners: the paper's)."),
+        click.option("--clearance", default=0.005, show_default=True, type=float,
+                     help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m)."),
+    )
+
+    def decorate(f: Any) -> Any:
+        for option in reversed(options):
+            f = option(f)
+        return f
+
+    return decorate
+
+
+avoid_failed_option = click.option(
+    "--avoid-failed/--repeat-failed", "avoid_failed", default=True, show_default=True,
+    help="Skip grasps that repeat one that failed and try other objects before one that failed, until the next "
+         "success (--repeat-failed: the paper's loop).")
