@@ -486,3 +486,12 @@ def test_a_neighbour_inside_the_opening_is_a_sweep_collision():
     assert pipe.lift_grasps(rect, np.ones(1), depth, CAM, T_TOP_DOWN, BOX)[0].collision
     off = GraspPipeline(None, pipe.grasp_model, PipelineConfig(sweep_check=False), class_names=["bar", "other"])
     assert not off.lift_grasps(rect, np.ones(1), depth, CAM, T_TOP_DOWN, BOX)[0].collision
+
+
+@pytest.mark.parametrize("kw, what", [
+    ({"avoid_iou": 1.0}, "avoid_iou"), ({"avoid_iou": -0.1}, "avoid_iou"),
+    ({"finger_length_m": 0.004}, "finger_length_m"), ({"palm_along_m": 0.0}, "palm_along_m"), ({"palm_margin_m": -0.001}, "palm_margin_m"),
+])
+def test_new_pipeline_settings_are_validated(kw, what):
+    with pytest.raises(StackgraspError, match=what):
+        PipelineConfig(**kw).validate()
