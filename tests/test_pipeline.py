@@ -495,3 +495,35 @@ def test_a_neighbour_inside_the_opening_is_a_sweep_collision():
 def test_new_pipeline_settings_are_validated(kw, what):
     with pytest.raises(StackgraspError, match=what):
         PipelineConfig(**kw).validate()
+
+
+@settings(max_examples=60, deadline=None)
+@given(cx=st.floats(5, 95), cy=st.floats(5, 95), w=st.floats(2, 60), h=st.floats(2, 30), theta=st.floats(0, 180),
+       seed=st.integers(0, 2**16), boxed=st.booleans())
+def test_object_top_is_the_min_over_the_rectangles_pixels_up_to_the_boundary_ones(cx, cy, w, h, theta, seed, boxed):
+    from stackgrasp.pipeline.depth import object_top
+
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(0.4, 0.6, (100, 100)).astype(np.float32)
+    d[rng.random((100, 100)) < 0.1] = 0.0  # holes
+    rect = np.array([cx, cy, w, h, theta])
+    box = np.array([50.0, 50.0, 40.0, 30.0, 20.0]) if boxed else None
+    yy, xx = np.mgrid[0:100, 0:100]
+    centres = np.stack([xx + 0.5, yy + 0.5], -1)
+
+    def min_over(grow: float) -> float:  # pixel centres inside the rectangle grown by `grow` px on each side
+        r = rect.copy()
+        r[2:4] = np.maximum(r[2:4] + 2 * grow, 0)
+        m = points_in_rbox(centres, r) & (d > 0)
+        if box is not None:
+            b = box.copy()
+            b[2:4] = np.maximum(b[2:4] + 2 * grow, 0)
+            m &= points_in_rbox(centres, b)
+        return float(d[m].min()) if m.any() else np.inf
+
+    top = object_top(d, rect[None], box)[0]
+    inner, outer = min_over(-1.0), min_over(1.0)
+    if np.isnan(top):
+        assert inner == np.inf
+    else:
+        assert outer <= top <= inner

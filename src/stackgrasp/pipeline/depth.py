@@ -38,6 +38,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from stackgrasp.geometry import rbox_to_corners
@@ -179,16 +180,54 @@ def grasp_depths(
     return DepthEstimate(z, [f"{n}-bite" if b else n for n, b in zip(est.rule, bite)], est.surface)
 
 
+MASK_SHIFT = 4
+"""Fractional bits of the corners given to OpenCV's polygon fill (:func:`box_window_mask`)."""
+
+
+def pixel_window(shape: tuple[int, int], corners: np.ndarray) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: the pixels (``x0 <= x < x1``) holding the points ``(..., 2)`` ``corners``, clipped to an
+    image of ``shape`` ``(H, W)`` (empty when they lie outside)."""
+    H, W = shape
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    x0, y0 = (max(0, int(np.floor(v))) for v in c.min(0))
+    x1, y1 = (min(lim, int(np.ceil(v)) + 1) for v, lim in zip(c.max(0), (W, H)))
+    return x0, y0, max(x0, x1), max(y0, y1)
+
+
+def box_window_mask(corners: np.ndarray, x0: int, y0: int, shape: tuple[int, int]) -> np.ndarray:
+    """``shape`` ``(h, w)`` bool mask of the image window at ``(x0, y0)``: the pixels the polygon ``corners``
+    ``(4, 2)`` (image px, pixel centres at ``+0.5``) covers, as OpenCV fills it (sub-pixel corners)."""
+    m = np.zeros(shape, np.uint8)
+    pts = np.round((np.asarray(corners, dtype=np.float64) - [x0 + 0.5, y0 + 0.5]) * (1 << MASK_SHIFT)).astype(np.int32)
+    cv2.fillConvexPoly(m, pts, 1, lineType=cv2.LINE_8, shift=MASK_SHIFT)
+    return m.astype(bool)
+
+
 def object_top(depth: np.ndarray, rects: np.ndarray, target_box: np.ndarray | None = None) -> np.ndarray:
-    """``(k,)`` the smallest valid depth (metres) of each rectangle's pixels on ``target_box`` (all of them without a box); NaN for none."""
+    """``(k,)`` the smallest valid depth (metres) of each rectangle's pixels (:func:`box_window_mask`) on
+    ``target_box``'s (all of them without a box); NaN for none."""
     r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    out = np.full(len(r), np.nan)
     if len(r) == 0:
-        return np.zeros(0)
-    pts = rect_samples(r)
-    vals = sample_depth(depth, pts)
+        return out
+    corners = rbox_to_corners(r)
+    x0, y0, x1, y1 = pixel_window(depth.shape, corners)
+    if x1 <= x0 or y1 <= y0:
+        return out
+    d = np.asarray(depth[y0:y1, x0:x1], dtype=np.float64)
+    d = np.where(np.isfinite(d) & (d > 0), d, np.inf)
     if target_box is not None:
-        vals = np.where(points_in_rbox(pts, target_box), vals, np.nan)
-    return _nan_reduce(np.nanmin, vals, -1)
+        on = box_window_mask(rbox_to_corners(np.asarray(target_box, dtype=np.float64).reshape(5)), x0, y0, d.shape)
+        d = np.where(on, d, np.inf)
+    for i in range(len(r)):
+        a, b, c, e = pixel_window(depth.shape, corners[i])
+        if c <= a or e <= b:
+            continue
+        sub = d[b - y0:e - y0, a - x0:c - x0]
+        v = sub[box_window_mask(corners[i], a, b, sub.shape)]
+        if v.size and np.isfinite(v.min()):
+            out[i] = v.min()
+    return out
 
 
 def _rule_depths(depth: np.ndarray, r: np.ndarray, rule: str, target_box: np.ndarray | None, radius: int,

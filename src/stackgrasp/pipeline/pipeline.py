@@ -10,6 +10,12 @@ Steps (the paper's Algorithm 1 up to the robot motion, DESIGN.md 8):
    score order, at most ``target_candidates`` of them, and the target is the first whose best
    grasp is free of collisions (:mod:`~stackgrasp.pipeline.collision`); when none is, the first
    detection stays the target. Tie-break: score order (the detector's own for equal scores).
+   With ``cover_rise_m`` set, detections that the depth image shows covered by another
+   detection (:mod:`~stackgrasp.pipeline.occlusion`) are tried after the uncovered ones (score
+   order within each group; ``counts['covered']``): the test runs in that order on at most
+   ``target_candidates`` detections and stops once there are as many uncovered ones as targets
+   may be tried (one for ``score``). Its time counts in ``stage1``. Caller-given detections
+   (oracle perception) are taken as they are.
    ``avoid_boxes`` (the loop's objects that just failed): detections overlapping one of them
    at rotated IoU > ``avoid_iou`` are tried after all others (still in score order among
    themselves); when every detection overlaps one, the order is the score order.
@@ -54,6 +60,7 @@ from stackgrasp.pipeline.config import PipelineConfig
 from stackgrasp.pipeline.depth import grasp_depths, points_in_rbox
 from stackgrasp.pipeline.frames import Pinhole, check_rigid, grasp_poses, metres_per_pixel
 from stackgrasp.pipeline.models import load_detector, load_grasp_detector
+from stackgrasp.pipeline.occlusion import covered
 
 __all__ = ["Grasp3D", "GraspPipeline", "PipelineResult", "load_pipeline", "target_order"]
 
@@ -330,14 +337,22 @@ class GraspPipeline:
         t = time.perf_counter()
         det = self.detect(rgb) if detections is None else _check_detections(detections)
         times["stage1"] = time.perf_counter() - t
-        counts = dict.fromkeys(("candidates", "off_target", "no_depth", "collisions", "rejected", "kept", "targets_tried"), 0)
+        counts = dict.fromkeys(("candidates", "off_target", "no_depth", "collisions", "rejected", "kept", "targets_tried", "covered"), 0)
         result = PipelineResult(det, self.class_names, None, [], times, counts)
         n = len(det["scores"])
         if n == 0:
             return self._finish(result, t0)
-        tries = min(n, self.config.target_candidates) if self.config.target_choice == "clear" else 1
+        cfg = self.config
+        tries = min(n, cfg.target_candidates) if cfg.target_choice == "clear" else 1
+        cov = None
+        if cfg.cover_rise_m is not None and detections is None and n > 1:
+            t = time.perf_counter()
+            cov = covered(depth, det["boxes"], cfg.cover_rise_m, candidates=cfg.target_candidates,
+                          order=target_order(det["boxes"], avoid_boxes, cfg.avoid_iou), wanted=tries)
+            counts["covered"] = int(cov.sum())
+            times["stage1"] += time.perf_counter() - t
         first = None
-        for k in target_order(det["boxes"], avoid_boxes, self.config.avoid_iou)[:tries]:
+        for k in target_order(det["boxes"], avoid_boxes, cfg.avoid_iou, cov)[:tries]:
             trial = self._on_target(rgb, depth, intrinsics, T, det, k, times)
             counts["targets_tried"] += 1
             first = first or trial
@@ -376,20 +391,25 @@ class GraspPipeline:
         return result
 
 
-def target_order(boxes: np.ndarray, avoid_boxes: np.ndarray | None, avoid_iou: float = 0.5) -> list[int]:
+def target_order(boxes: np.ndarray, avoid_boxes: np.ndarray | None, avoid_iou: float = 0.5,
+                 covered: np.ndarray | None = None) -> list[int]:
     """Indices of ``boxes`` ``(n, 5)`` (best first) in the order targets are tried: those overlapping no box of
-    ``avoid_boxes`` ``(m, 5)`` at rotated IoU > ``avoid_iou`` first, then the rest; each group keeps its order."""
+    ``avoid_boxes`` ``(m, 5)`` at rotated IoU > ``avoid_iou`` first, then the rest; within each group the
+    uncovered ones (``covered`` ``(n,)`` bool, ``None``: none is) before the covered; each keeps its order."""
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
     idx = list(range(len(b)))
-    if avoid_boxes is None or len(b) == 0:
+    if len(b) == 0:
         return idx
-    a = np.asarray(avoid_boxes, dtype=np.float64).reshape(-1, 5)
-    if len(a) == 0:
-        return idx
-    from stackgrasp.geometry import rbox_iou_fast
+    hit = np.zeros(len(b), dtype=bool)
+    a = None if avoid_boxes is None else np.asarray(avoid_boxes, dtype=np.float64).reshape(-1, 5)
+    if a is not None and len(a):
+        from stackgrasp.geometry import rbox_iou_fast
 
-    hit = (np.asarray(rbox_iou_fast(b, a)) > avoid_iou).any(1)
-    return [i for i in idx if not hit[i]] + [i for i in idx if hit[i]]
+        hit = (np.asarray(rbox_iou_fast(b, a)) > avoid_iou).any(1)
+    cov = np.zeros(len(b), dtype=bool) if covered is None else np.asarray(covered, dtype=bool).reshape(-1)
+    if len(cov) != len(b):
+        raise StackgraspError(f"target_order: {len(b)} boxes but {len(cov)} covered flags")
+    return sorted(idx, key=lambda i: (bool(hit[i]), bool(cov[i])))  # stable: score order within a group
 
 
 def load_pipeline(detector_weights: str | PathLike[str] | None = None, grasp_weights: str | PathLike[str] | None = None,

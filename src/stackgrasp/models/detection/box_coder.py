@@ -85,6 +85,13 @@ class YOLOGrid:
     def num_predictions(self) -> int:
         return int(self.cell_x.shape[0])
 
+    def take(self, index: torch.Tensor) -> YOLOGrid:
+        """The per-prediction fields at flat ``index`` ``(M,)`` (to decode those predictions only); the
+        per-scale fields are kept, so :meth:`flat_index` still refers to the full grid."""
+        return YOLOGrid(self.cell_x[index], self.cell_y[index], self.stride[index], self.anchor_wh[index],
+                        self.anchor[index], self.scale[index], self.shapes, self.strides, self.offsets, self.masks,
+                        self.anchors)
+
     def flat_index(self, scale: int, anchor_in_scale: int, row: int, col: int) -> int:
         h, w = self.shapes[scale]
         return self.offsets[scale] + anchor_in_scale * h * w + row * w + col

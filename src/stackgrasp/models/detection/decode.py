@@ -63,16 +63,20 @@ class YOLOPostProcessor:
     def __call__(self, pred: torch.Tensor, grid: YOLOGrid) -> list[dict[str, torch.Tensor]]:
         layout = self.box_coder.layout
         pred = pred.float()
-        obj = torch.sigmoid(pred[..., layout.conf])
-        cls_prob, labels_all = torch.sigmoid(pred[..., layout.classes]).max(-1)
-        scores_all = obj * cls_prob
-        boxes_all = self.box_coder.decode(pred, grid)
+        obj_all = torch.sigmoid(pred[..., layout.conf])
         out = []
         for b in range(pred.shape[0]):
-            keep = torch.nonzero(scores_all[b] >= self.conf_threshold).squeeze(1)
+            # score = objectness x class probability <= objectness (also in floating point): only
+            # predictions whose objectness reaches the threshold can, so only they are decoded
+            cand = torch.nonzero(obj_all[b] >= self.conf_threshold).squeeze(1)
+            cls_prob, labels = torch.sigmoid(pred[b, cand][:, layout.classes]).max(-1)
+            scores = obj_all[b, cand] * cls_prob
+            sel = scores >= self.conf_threshold
+            keep, scores, labels = cand[sel], scores[sel], labels[sel]
             if keep.numel() > self.pre_nms_top_k:
-                keep = keep[scores_all[b, keep].topk(self.pre_nms_top_k).indices]
-            scores, labels, boxes = scores_all[b, keep], labels_all[b, keep], boxes_all[b, keep]
+                top = scores.topk(self.pre_nms_top_k).indices
+                keep, scores, labels = keep[top], scores[top], labels[top]
+            boxes = self.box_coder.decode(pred[b, keep], grid.take(keep))
             ok = torch.isfinite(boxes).all(1) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0)
             scores, labels, boxes = scores[ok], labels[ok], boxes[ok]
             nms_labels = torch.zeros_like(labels) if self.class_agnostic else labels

@@ -320,9 +320,16 @@ class YOLOv3(nn.Module):
         return self.head(self.neck(self.backbone(images)))
 
     def grid_for(self, outputs: list[torch.Tensor]) -> YOLOGrid:
-        """The :class:`YOLOGrid` (cells, strides, anchors per prediction) of ``outputs``."""
-        shapes = [(o.shape[-2], o.shape[-1]) for o in outputs]
-        return make_grid(shapes, self.strides, self.anchors, self.config.anchor_masks)
+        """The :class:`YOLOGrid` (cells, strides, anchors per prediction) of ``outputs``; the last one made
+        is kept and reused while the output shapes, the anchors' device and values stay the same."""
+        shapes = [(int(o.shape[-2]), int(o.shape[-1])) for o in outputs]
+        key = (tuple(shapes), self.anchors.device, self.anchors._version, self.anchors.data_ptr())
+        cached = getattr(self, "_grid_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        grid = make_grid(shapes, self.strides, self.anchors, self.config.anchor_masks)
+        self._grid_cache = (key, grid)
+        return grid
 
     def forward(self, images: torch.Tensor, targets: list[dict[str, torch.Tensor]] | None = None):
         outputs = self.raw_forward(images)

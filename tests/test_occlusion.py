@@ -1,0 +1,132 @@
+"""The depth test of covered detections (pipeline.occlusion) and its place in the target order."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from stackgrasp.errors import StackgraspError
+from stackgrasp.pipeline import GraspPipeline, PipelineConfig, target_order
+from stackgrasp.pipeline.depth import points_in_rbox
+from stackgrasp.pipeline.occlusion import cover_rise, covered
+
+TABLE = 0.6
+UNDER = np.array([100.0, 100.0, 120.0, 20.0, 0.0])  # a bar lying on the table
+OVER = np.array([100.0, 100.0, 120.0, 20.0, 90.0])  # a bar across it, resting on it
+
+
+def _paint(depth: np.ndarray, box: np.ndarray, z: float) -> None:
+    h, w = depth.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    depth[points_in_rbox(np.stack([xx + 0.5, yy + 0.5], -1), box)] = z
+
+
+def _crossed(under_top: float = 0.58, thickness: float = 0.015, offset: float = 0.0, over: np.ndarray = OVER) -> np.ndarray:
+    d = np.full((200, 200), TABLE + offset, np.float32)
+    _paint(d, UNDER, under_top + offset)
+    _paint(d, over, under_top - thickness + offset)
+    return d
+
+
+def test_the_bar_underneath_is_covered_by_the_rise_of_the_one_on_it():
+    d = _crossed()
+    boxes = np.stack([UNDER, OVER])
+    # overlap: the upper bar (0.565 m); the lower bar's own part: 0.58 m -> it rises 15 mm above the lower bar
+    assert cover_rise(d, boxes, 0) == pytest.approx(0.015, abs=1e-6)
+    assert cover_rise(d, boxes, 1) == pytest.approx(0.0, abs=1e-6)  # the upper bar shows its own surface there
+    assert covered(d, boxes, 0.008).tolist() == [True, False]
+    assert covered(d, boxes, 0.02).tolist() == [False, False]  # a rise below the threshold says nothing
+    assert covered(d, boxes[::-1], 0.008).tolist() == [False, True]  # follows the box, not its rank
+
+
+def test_no_overlap_one_box_or_missing_depth_says_nothing():
+    d = _crossed()
+    apart = np.stack([UNDER, [100.0, 170.0, 40.0, 20.0, 0.0]])
+    assert cover_rise(d, apart, 0) == float("-inf")
+    assert cover_rise(d, UNDER[None], 0) == float("-inf")
+    holes = d.copy()
+    holes[90:111, 90:111] = np.nan  # the overlap is all holes
+    assert cover_rise(holes, np.stack([UNDER, OVER]), 0) == float("-inf")
+    holes[90:111, 90:111] = 0.0
+    assert not covered(holes, np.stack([UNDER, OVER]), 0.0).any()
+
+
+def test_only_the_first_candidates_are_tested():
+    d = _crossed()
+    boxes = np.stack([OVER, UNDER])
+    assert covered(d, boxes, 0.008, candidates=1).tolist() == [False, False]
+    assert covered(d, boxes, 0.008, candidates=2).tolist() == [False, True]
+
+
+@settings(max_examples=40, deadline=None)
+@given(theta=st.floats(0, 180), thickness=st.floats(0.003, 0.05), under_top=st.floats(0.50, 0.595),
+       offset=st.floats(-0.2, 0.2))
+def test_the_rise_is_the_upper_objects_thickness_at_any_crossing_angle_and_camera_height(theta, thickness, under_top, offset):
+    over = np.array([100.0, 100.0, 120.0, 20.0, theta])
+    d = _crossed(under_top, thickness, offset, over)
+    boxes = np.stack([UNDER, over])
+    if abs(np.sin(np.radians(theta))) < 0.2:  # nearly parallel: the upper bar hides most of the lower one,
+        assert cover_rise(d, boxes, 1) <= 1e-5  # and has no part of its own when they coincide (-inf)
+        return
+    assert cover_rise(d, boxes, 0) == pytest.approx(thickness, abs=1e-5)
+    assert cover_rise(d, boxes, 1) == pytest.approx(0.0, abs=1e-5)
+
+
+def test_target_order_puts_covered_after_uncovered_and_avoided_after_both():
+    boxes = np.array([[10.0, 10, 20, 10, 0], [50.0, 50, 20, 10, 0], [90.0, 90, 20, 10, 0]])
+    cov = np.array([True, False, False])
+    assert target_order(boxes, None, covered=cov) == [1, 2, 0]
+    assert target_order(boxes, boxes[1:2], covered=cov) == [2, 0, 1]  # avoided goes last even when uncovered
+    assert target_order(boxes, None, covered=np.ones(3, bool)) == [0, 1, 2]  # all covered: the score order
+    with pytest.raises(StackgraspError, match="covered flags"):
+        target_order(boxes, None, covered=np.ones(2, bool))
+
+
+class _StubStage2(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        from types import SimpleNamespace
+
+        from stackgrasp.models.grasp.detector import GraspModelConfig
+
+        self.config = GraspModelConfig(channels="rgd", input_size=64)
+        self.postprocess = SimpleNamespace(pre_nms_top_k=100)
+
+    def forward(self, x):
+        return [{"grasps": torch.tensor([[32.0, 32.0, 20.0, 8.0, 90.0]]), "scores": torch.tensor([0.9])}]
+
+
+@pytest.mark.parametrize("rise, target", [(0.008, 1), (None, 0)])
+def test_the_pipeline_takes_an_uncovered_detection_of_its_own_detector_first(rise, target):
+    from types import SimpleNamespace
+
+    d = _crossed()
+    rgb = np.zeros((200, 200, 3), np.uint8)
+    cam = SimpleNamespace(fx=500.0, fy=500.0, cx=100.0, cy=100.0, width=200, height=200)
+    T = np.array([[1.0, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 0.6], [0, 0, 0, 1]])
+    dets = {"boxes": np.stack([UNDER, OVER]), "scores": np.array([0.9, 0.8], np.float32), "labels": np.zeros(2, np.int64)}
+    pipe = GraspPipeline(None, _StubStage2(), PipelineConfig(cover_rise_m=rise), class_names=["bar"])
+    pipe.detect = lambda image: dets  # stage 1 stand-in
+    res = pipe(rgb, d, cam, T)
+    assert res.target == target and res.counts["covered"] == (1 if rise else 0)
+    given_ = pipe(rgb, d, cam, T, detections=dets)  # caller-given (oracle) detections are taken as they are
+    assert given_.target == 0 and given_.counts["covered"] == 0
+
+
+def test_cover_rise_is_validated():
+    with pytest.raises(StackgraspError, match="cover_rise_m"):
+        PipelineConfig(cover_rise_m=-0.001).validate()
+    assert PipelineConfig(cover_rise_m=None).validate().cover_rise_m is None
+
+
+def test_the_test_runs_in_the_given_order_and_stops_at_the_wanted_uncovered():
+    d = _crossed()
+    apart = np.array([40.0, 170.0, 40.0, 20.0, 0.0])
+    boxes = np.stack([UNDER, OVER, apart])
+    assert covered(d, boxes, 0.008).tolist() == [True, False, False]
+    assert covered(d, boxes, 0.008, wanted=1).tolist() == [True, False, False]  # 0 covered, 1 clear: stop
+    assert covered(d, boxes, 0.008, order=[1, 0, 2], wanted=1).tolist() == [False, False, False]  # 1 clear first
+    assert covered(d, boxes, 0.008, order=[2, 0, 1], wanted=2, candidates=2).tolist() == [True, False, False]
