@@ -51,7 +51,6 @@ pipeline (one torch thread); results are merged by key, so their order never mat
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -64,7 +63,7 @@ import numpy as np
 
 from stackgrasp.errors import StackgraspError
 from stackgrasp.loop.oracle import PERCEPTIONS
-from stackgrasp.utils.io import write_json_atomic
+from stackgrasp.utils.io import file_sha256, write_json_atomic
 
 __all__ = [
     "METRIC_KEYS",
@@ -124,13 +123,7 @@ def trial_seed(seed: int, n: int, trial: int) -> int:
 
 
 def _sha(path: str | None) -> str | None:
-    if path is None:
-        return None
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
+    return None if path is None else file_sha256(path)
 
 
 @dataclass(frozen=True)
@@ -148,6 +141,7 @@ class SimBenchConfig:
     clearance: float = 0.005
     max_consecutive_failures: int = 3
     avoid_failed: bool = True
+    backend: str | None = "torch"
     save_frames: bool = False
     models_sha: dict[str, str | None] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
@@ -169,8 +163,11 @@ class SimBenchConfig:
         if self.max_consecutive_failures < 1:
             raise StackgraspError(f"max_consecutive_failures: expected >= 1, got {self.max_consecutive_failures}")
         self.pipeline_config()  # --depth-rule, --clearance
+        from stackgrasp.models.onnx import check_backend
+
+        backend = check_backend(self.backend)  # None -> the faster installed one, named in the identity
         det, grasp, notes = resolve_models(self.detector_weights, self.grasp_weights)
-        return SimBenchConfig(**{**asdict(self), "sizes": tuple(self.sizes), "detector_weights": str(det), "grasp_weights": str(grasp),
+        return SimBenchConfig(**{**asdict(self), "backend": backend, "sizes": tuple(self.sizes), "detector_weights": str(det), "grasp_weights": str(grasp),
                                  "models_sha": {"detector": _sha(str(det)), "grasp": _sha(str(grasp))}, "notes": tuple(notes)})
 
     def pipeline_config(self):
@@ -186,6 +183,8 @@ class SimBenchConfig:
         d = asdict(self)
         for k in ("sizes", "trials", "detector_weights", "grasp_weights", "notes", "save_frames"):
             d.pop(k)
+        if d["backend"] == "torch":  # folders made before the backend existed were torch runs: they stay resumable
+            d.pop("backend")
         cell = SimCellConfig()
         d["cell"] = {"motion": asdict(cell.motion), "remove_settled": cell.remove_settled, "kinematic_transfers": cell.kinematic_transfers}
         return d
@@ -208,7 +207,8 @@ def _pipeline(cfg: SimBenchConfig):
     key = json.dumps(cfg.identity(), sort_keys=True) + str(cfg.detector_weights) + str(cfg.grasp_weights)
     if _PIPELINE.get("key") != key:
         _PIPELINE.clear()
-        _PIPELINE.update(key=key, pipe=load_pipeline(cfg.detector_weights, cfg.grasp_weights, cfg.pipeline_config()))
+        _PIPELINE.update(key=key, pipe=load_pipeline(cfg.detector_weights, cfg.grasp_weights, cfg.pipeline_config(),
+                                                            backend=cfg.backend))
     return _PIPELINE["pipe"]
 
 

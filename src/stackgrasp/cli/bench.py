@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from stackgrasp.cli.options import avoid_failed_option, pipeline_options
+from stackgrasp.cli.options import avoid_failed_option, backend_option, pipeline_options
 from stackgrasp.utils.io import write_json_atomic
 
 
@@ -160,10 +160,11 @@ def bench_detector(weights: tuple[str, ...], names: tuple[str, ...], image_path:
               help="Stage-2 checkpoint [default: models/sim-grasp.pt, else models/cornell-rgd.pt].")
 @click.option("--stage2-top-k", type=click.IntRange(min=1),
               help="Stage-2 candidates passed to NMS [default: the grasp model's pre_nms_top_k].")
+@backend_option
 @click.option("--threads", default=0, type=click.IntRange(min=0), help="torch intra-op threads (0: leave as is).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
 def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int, detector_weights: str | None,
-                   grasp_weights: str | None, stage2_top_k: int | None, threads: int, json_path: str | None) -> None:
+                   grasp_weights: str | None, stage2_top_k: int | None, backend: str, threads: int, json_path: str | None) -> None:
     """Two-stage pipeline per frame (CPU, fp32): stage 1 / crop / stage 2 / depth+3D / total, and
     total / (stage-1 forward + stage-2 forward) from the same run."""
     import torch
@@ -174,15 +175,56 @@ def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int,
     if threads:
         torch.set_num_threads(threads)
     grasp_path, note = bench_grasp_weights(grasp_weights)
-    pipe = load_pipeline(detector_weights, grasp_path, PipelineConfig(stage2_pre_nms_top_k=stage2_top_k))
+    pipe = load_pipeline(detector_weights, grasp_path, PipelineConfig(stage2_pre_nms_top_k=stage2_top_k),
+                         backend=None if backend == "auto" else backend)
     frames = dataset_frames(data_dir, n_frames) if data_dir else simulated_frames(n_frames, seed)
     result = run_pipeline_benchmark(pipe, frames, repeats)
     if note:
         result.notes.append(note)
     top_k = stage2_top_k or pipe.grasp_model.config.pre_nms_top_k
     result.notes.append(f"models: {detector_weights or 'models/sim-detector.pt'} + {grasp_path.name} "
-                        f"(stage-2 NMS over the best {top_k}); frames: "
+                        f"(stage-2 NMS over the best {top_k}) on {pipe.backend}; frames: "
                         + (data_dir if data_dir else f"{n_frames} simulated stacked piles, seed {seed}"))
+    click.echo(result.table())
+    if json_path:
+        write_json_atomic(json_path, result.to_json())
+
+
+@bench_group.command("backends")
+@click.option("--frames", "n_frames", default=6, show_default=True, type=click.IntRange(min=1), help="Simulated piles to run on.")
+@click.option("--repeats", default=3, show_default=True, type=click.IntRange(min=1), help="Timed runs per frame and backend.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the in-process piles.")
+@click.option("--detector-weights", type=click.Path(dir_okay=False), help="Stage-1 checkpoint [default: models/sim-detector.pt].")
+@click.option("--grasp-weights", type=click.Path(dir_okay=False),
+              help="Stage-2 checkpoint [default: models/sim-grasp.pt, else models/cornell-rgd.pt].")
+@click.option("--cornell", "cornell_dir", type=click.Path(file_okay=False),
+              help="Also compare stage 2 on the validation images of this Cornell-layout folder.")
+@click.option("--images", "n_images", default=50, show_default=True, type=click.IntRange(min=1), help="Cornell images to compare.")
+@click.option("--threads", default=0, type=click.IntRange(min=0), help="Intra-op threads of both backends (0: leave torch's as is).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
+def bench_backends(n_frames: int, repeats: int, seed: int, detector_weights: str | None, grasp_weights: str | None,
+                   cornell_dir: str | None, n_images: int, threads: int, json_path: str | None) -> None:
+    """Eager PyTorch against ONNX Runtime in the same run (CPU, fp32): each stage's network and the whole
+    pipeline, the ratios, and whether the decoded top-1 results agree."""
+    import torch
+
+    from stackgrasp.benchmarks.backends import cornell_inputs, run_backends_benchmark
+    from stackgrasp.benchmarks.pipeline import bench_grasp_weights, simulated_frames
+    from stackgrasp.pipeline import PipelineConfig, load_pipeline
+
+    if threads:
+        torch.set_num_threads(threads)
+    grasp_path, note = bench_grasp_weights(grasp_weights)
+    cfg = PipelineConfig(collision_aware="rank")
+    eager = load_pipeline(detector_weights, grasp_path, cfg, backend="torch")
+    ort = load_pipeline(detector_weights, grasp_path, cfg, backend="onnxruntime")
+    frames = simulated_frames(n_frames, seed)
+    cornell = cornell_inputs(cornell_dir, eager.grasp_model, n_images) if cornell_dir else None
+    result = run_backends_benchmark(eager, ort, frames, repeats, cornell)
+    if note:
+        result.notes.append(note)
+    result.notes.append(f"models: {detector_weights or 'models/sim-detector.pt'} + {grasp_path.name}; frames: "
+                        f"{n_frames} simulated stacked piles, seed {seed}")
     click.echo(result.table())
     if json_path:
         write_json_atomic(json_path, result.to_json())
@@ -207,7 +249,7 @@ def bench_pipeline(n_frames: int, repeats: int, data_dir: str | None, seed: int,
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), help="Draw the bar plot beside the paper's (PNG).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def bench_sim(objects: str, trials: int, workers: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,
-              seed: int, avoid_failed: bool, detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
+              backend: str, seed: int, avoid_failed: bool, detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
               json_path: str | None, plot_path: str | None, quiet: bool) -> None:
     """The simulated Table 5: fresh stacked piles cleared by the loop; per pile size top-object detection,
     HGSR, declutter rate, grasp success and erroneous touches per attempt, perception time."""
@@ -218,7 +260,8 @@ def bench_sim(objects: str, trials: int, workers: int, perception: str, collisio
         raise StackgraspError(f"--workers: expected at least 1, got {workers}")
     cfg = SimBenchConfig(sizes=parse_sizes(objects), trials=trials, perception=perception, collision_aware=collision_aware,
                          seed=seed, detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
-                         clearance=clearance, avoid_failed=avoid_failed, save_frames=save_frames).validate()
+                         clearance=clearance, avoid_failed=avoid_failed, save_frames=save_frames,
+                         backend=None if backend == "auto" else backend).validate()
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
     out = out_dir or f"runs/bench-sim/{perception}-collision-{collision_aware}-seed{seed}"
@@ -226,7 +269,7 @@ def bench_sim(objects: str, trials: int, workers: int, perception: str, collisio
     click.echo(markdown_table(report))
     c = report["config"]
     click.echo(f"perception {perception}, collision-aware {collision_aware}, depth rule {depth_rule} (clearance {clearance:g} m), "
-               f"{'failures not repeated' if avoid_failed else 'failures repeated'}, seed {seed}; "
+               f"networks on {cfg.backend}, {'failures not repeated' if avoid_failed else 'failures repeated'}, seed {seed}; "
                f"{c['trials_run']} trials run, {c['trials_resumed']} resumed, {c['wall_s']:.0f} s on {workers} worker(s); results in {out}")
     if json_path:
         write_json_atomic(json_path, report)

@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-__all__ = ["avoid_failed_option", "collision_aware_option", "pipeline_options"]
+__all__ = ["avoid_failed_option", "backend_option", "collision_aware_option", "pipeline_options"]
 
 COLLISION_CHOICES = ("on", "off", "rank", "reject")
 """The keys of :data:`stackgrasp.loop.demo.COLLISION_CHOICES` (not imported: the CLI starts without torch)."""
@@ -20,14 +20,21 @@ def collision_aware_option(default: str) -> Callable[[Any], Any]:
              "grasp is clear is preferred; rank / reject: act on the grasps only; off: only report.")
 
 
+backend_option = click.option(
+    "--backend", type=click.Choice(["auto", "torch", "onnxruntime"]), default="auto", show_default=True,
+    help="Where the two networks run: eager PyTorch or ONNX Runtime (exported once per checkpoint); auto: "
+         "onnxruntime where it is installed (the faster one: stackgrasp bench backends), else torch.")
+
+
 def pipeline_options(collision_default: str) -> Callable[[Any], Any]:
-    """``--collision-aware`` (default ``collision_default``), ``--depth-rule`` and ``--clearance``."""
+    """``--collision-aware`` (default ``collision_default``), ``--depth-rule``, ``--clearance`` and ``--backend``."""
     options = (
         collision_aware_option(collision_default),
         click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
                      help="Grasp depth rule of the pipeline (corners: the paper's)."),
         click.option("--clearance", default=0.005, show_default=True, type=float,
                      help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m)."),
+        backend_option,
     )
 
     def decorate(f: Any) -> Any:

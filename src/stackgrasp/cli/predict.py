@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from stackgrasp.cli.options import collision_aware_option
+from stackgrasp.cli.options import backend_option, collision_aware_option
 from stackgrasp.utils.io import write_json_atomic
 
 
@@ -72,11 +72,12 @@ def predict_grasp(image: Path, weights: Path, out_png: Path, depth: Path | None,
 @click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
               help="How the grasp depth is read: the paper's rectangle corners, the centre, or the object's top.")
 @collision_aware_option("on")
+@backend_option
 @click.option("--top-k", default=5, show_default=True, type=click.IntRange(min=1), help="Grasps to draw (best first).")
 @click.option("--threads", default=0, type=click.IntRange(min=0), help="torch intra-op threads (0: leave as is).")
 def predict_scene(rgb: Path, depth_path: Path, intrinsics_path: Path, pose_path: Path | None, out_png: Path,
                   json_path: Path | None, detector_weights: Path | None, grasp_weights: Path | None, depth_rule: str,
-                  collision_aware: str, top_k: int, threads: int) -> None:
+                  collision_aware: str, backend: str, top_k: int, threads: int) -> None:
     """The two-stage pipeline on one RGB-D frame: top-layer objects, the target (highest score),
     ranked grasps on it in pixels and as 3D poses (camera and base frames), with the opening."""
     import torch
@@ -93,7 +94,7 @@ def predict_scene(rgb: Path, depth_path: Path, intrinsics_path: Path, pose_path:
 
     grasps_mode, target_choice = COLLISION_CHOICES[collision_aware]
     cfg = PipelineConfig(depth_rule=depth_rule, collision_aware=grasps_mode, target_choice=target_choice, max_grasps=max(top_k, 10))
-    pipe = load_pipeline(detector_weights, grasp_weights, cfg)
+    pipe = load_pipeline(detector_weights, grasp_weights, cfg, backend=None if backend == "auto" else backend)
     res = pipe(frame.rgb, frame.depth, frame.intrinsics, frame.T_base_cam)
     save_rgb(out_png, draw_result(frame.rgb, res, frame.intrinsics, cfg, top_k))
     json_path = json_path or out_png.with_suffix(".json")

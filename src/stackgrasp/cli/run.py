@@ -30,7 +30,7 @@ def run_group() -> None:
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write an annotated frame per step.")
 @click.option("--threads", default=1, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
 def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,
-            detector_weights: str | None, grasp_weights: str | None, max_attempts: int | None, max_failures: int,
+            backend: str, detector_weights: str | None, grasp_weights: str | None, max_attempts: int | None, max_failures: int,
             avoid_failed: bool, overlays: bool, threads: int) -> None:
     """Clear one simulated pile with the loop, a line per step; the run folder gets every row and the summary."""
     from stackgrasp.benchmarks.sim import SimBenchConfig, parse_sizes
@@ -47,10 +47,10 @@ def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_
     parse_sizes(str(n_objects))
     cfg = SimBenchConfig(sizes=(n_objects,), trials=1, perception=perception, collision_aware=collision_aware, seed=seed,
                          detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
-                         clearance=clearance, avoid_failed=avoid_failed).validate()
+                         clearance=clearance, avoid_failed=avoid_failed, backend=None if backend == "auto" else backend).validate()
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
-    pipe = load_pipeline(cfg.detector_weights, cfg.grasp_weights, cfg.pipeline_config())
+    pipe = load_pipeline(cfg.detector_weights, cfg.grasp_weights, cfg.pipeline_config(), backend=cfg.backend)
     with SimCell.from_pile(n_objects, seed) as cell:
         perceive = perception_for(perception, pipe, cell)
         loop_cfg = LoopConfig.for_cell(cell.config.motion, max_attempts=max_attempts or default_max_attempts(n_objects),

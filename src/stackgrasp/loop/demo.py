@@ -113,10 +113,12 @@ def run_demo(
     echo: Callable[[str], None] = print,
     depth_rule: str = "corners",
     clearance: float = 0.005,
+    backend: str | None = None,
 ) -> tuple[LoopResult, Path]:
     """Clear one simulated pile (module docstring); returns the loop's result and the contact sheet's path.
 
-    ``collision_aware``, ``depth_rule``, ``clearance``: the pipeline's settings (:func:`pipeline_config`).
+    ``collision_aware``, ``depth_rule``, ``clearance``: the pipeline's settings (:func:`pipeline_config`);
+    ``backend``: where its networks run (:func:`~stackgrasp.pipeline.load_pipeline`; ``None``: the faster installed).
 
     Raises:
         MissingFileError / StackgraspError: missing or mismatched model files, a pile size
@@ -135,13 +137,13 @@ def run_demo(
     det, grasp, notes = resolve_models(detector_weights, grasp_weights)
     for note in notes:
         echo(f"note: {note}")
-    pipe = load_pipeline(det, grasp, pcfg)
+    pipe = load_pipeline(det, grasp, pcfg, backend=backend)
     t0 = time.perf_counter()
     with SimCell.from_pile(n_objects, seed) as cell:
         echo(f"pile of {n_objects} objects (seed {seed}): {', '.join(s.name for s in cell.object_states())}")
         cfg = LoopConfig.for_cell(cell.config.motion, max_attempts=default_max_attempts(n_objects), save_overlays=True)
         info: dict[str, Any] = {"command": "demo", "seed": seed, "n_objects_requested": n_objects,
-                                "models": {"detector": str(det), "grasp": str(grasp)}, "notes": notes,
+                                "models": {"detector": str(det), "grasp": str(grasp)}, "backend": pipe.backend, "notes": notes,
                                 "pipeline": asdict(pipe.config)}
         res = run_cell(cell, pipe, cfg, run_dir=out, run_info=info, on_step=lambda r: echo(format_step(r)))
     overlays = [r.frame["overlay"] for r in res.rows if r.frame.get("overlay")]

@@ -19,7 +19,7 @@ from stackgrasp.models.detection.yolo import YOLOv3, load_yolo_model
 from stackgrasp.models.grasp.detector import CHECKPOINT_KIND as GRASP_KIND
 from stackgrasp.models.grasp.detector import GraspDetector, load_grasp_model
 
-__all__ = ["DEFAULT_WEIGHTS", "MODELS_DIR", "default_weights", "load_detector", "load_grasp_detector", "resolve_weights"]
+__all__ = ["DEFAULT_WEIGHTS", "MODELS_DIR", "checkpoint_kind", "default_weights", "load_detector", "load_grasp_detector", "resolve_weights"]
 
 MODELS_DIR = Path(__file__).resolve().parents[3] / "models"
 """The repository's ``models/`` folder (``src/stackgrasp/pipeline`` -> repository root)."""
@@ -50,7 +50,8 @@ def resolve_weights(path: str | PathLike[str] | None, stage: str) -> Path:
     return p
 
 
-def _kind_of(path: Path) -> str | None:
+def checkpoint_kind(path: Path) -> str | None:
+    """The ``kind`` a checkpoint file declares (``None``: unreadable or none)."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # noqa: BLE001 - unreadable: the loader's own message stands
@@ -63,7 +64,7 @@ def _load(path: str | PathLike[str] | None, stage: str, loader, expected: str, m
     try:
         return loader(p, map_location=map_location)
     except StackgraspError as err:
-        kind = _kind_of(p)
+        kind = checkpoint_kind(p)
         if kind in _WHAT and kind != expected:
             raise StackgraspError(f"{p}: {_WHAT[kind]} checkpoint given as the {stage} model ({_OPTION[stage]})") from None
         raise StackgraspError(f"{stage} model ({_OPTION[stage]}): {err}") from None

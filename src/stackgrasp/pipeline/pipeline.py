@@ -232,6 +232,7 @@ class GraspPipeline:
         # rgd models with depth_in_blue (Chu et al.'s R,G,D pngs) take the same R,G,D layout:
         # the depth channel comes from the depth image, normalised per crop.
         self.device = torch.device(device)
+        self.backend = "torch"  # load_pipeline(..., backend='onnxruntime') sets it when the networks run in ONNX Runtime
         self.detector = detector.to(self.device).eval() if detector is not None else None
         self.grasp_model = grasp_model.to(self.device).eval()
         if detector is not None:
@@ -413,14 +414,31 @@ def target_order(boxes: np.ndarray, avoid_boxes: np.ndarray | None, avoid_iou: f
 
 
 def load_pipeline(detector_weights: str | PathLike[str] | None = None, grasp_weights: str | PathLike[str] | None = None,
-                  config: PipelineConfig | None = None, device: str | torch.device = "cpu") -> GraspPipeline:
+                  config: PipelineConfig | None = None, device: str | torch.device = "cpu",
+                  backend: str | None = "torch") -> GraspPipeline:
     """A pipeline from two checkpoint files (``None``: the defaults of :mod:`~stackgrasp.pipeline.models`).
+
+    ``backend``: ``torch`` (eager PyTorch) or ``onnxruntime`` (both networks in ONNX Runtime, their
+    ONNX files found or exported once by :func:`~stackgrasp.models.onnx.onnx_for`; decoding, NMS
+    and the rest stay the same code); ``None``: :func:`~stackgrasp.models.onnx.default_backend`.
 
     Raises:
         MissingFileError: a file (or the default) is missing; StackgraspError: a file of the
-        wrong kind (e.g. a grasp checkpoint given as the detector) or unreadable.
+        wrong kind (e.g. a grasp checkpoint given as the detector) or unreadable, an unknown
+        backend, or ``onnxruntime`` without the ``onnx`` extra.
     """
+    from stackgrasp.models.onnx import check_backend, onnx_for, use_onnxruntime
+    from stackgrasp.pipeline.models import resolve_weights
+    from stackgrasp.utils.io import file_sha256
+
     cfg = (config or PipelineConfig()).validate()
-    detector = load_detector(detector_weights, map_location=device)
-    grasp = load_grasp_detector(grasp_weights, map_location=device)
-    return GraspPipeline(detector, grasp, cfg, device)
+    backend = check_backend(backend)
+    det_path, grasp_path = resolve_weights(detector_weights, "detector"), resolve_weights(grasp_weights, "grasp")
+    detector = load_detector(det_path, map_location=device)
+    grasp = load_grasp_detector(grasp_path, map_location=device)
+    if backend == "onnxruntime":
+        for model, path in ((detector, det_path), (grasp, grasp_path)):
+            use_onnxruntime(model, onnx_for(model, path), file_sha256(path))
+    pipe = GraspPipeline(detector, grasp, cfg, device)
+    pipe.backend = backend
+    return pipe

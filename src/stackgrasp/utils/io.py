@@ -62,3 +62,14 @@ def torch_save_atomic(obj: Any, path: str | PathLike[str]) -> None:
 
     with atomic_open(path, "wb") as f:
         torch.save(obj, f)
+
+
+def file_sha256(path: str | PathLike[str], length: int = 16) -> str:
+    """The first ``length`` hex digits of the SHA-256 of the file at ``path`` (read in 1 MiB chunks)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:length]
