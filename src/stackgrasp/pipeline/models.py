@@ -1,7 +1,7 @@
 """The two models of the pipeline: default files, loading with errors that say which file is wrong.
 
-Defaults live in the repository's ``models/`` folder (found relative to this package, so they
-work from any working directory of an editable install): ``sim-detector.pt`` (stage 1) and
+Defaults are the package's own files (:data:`MODELS_DIR`, also reached as the repository's
+``models/``), so they work from any working directory and in a wheel install: ``sim-detector.pt`` (stage 1) and
 ``sim-grasp.pt`` (stage 2, trained on simulated object crops). :func:`resolve_weights` is the one
 place that turns "no path given" into a default file, or a message naming the option to pass.
 """
@@ -21,8 +21,9 @@ from stackgrasp.models.grasp.detector import GraspDetector, load_grasp_model
 
 __all__ = ["DEFAULT_WEIGHTS", "MODELS_DIR", "checkpoint_kind", "default_weights", "load_detector", "load_grasp_detector", "resolve_weights"]
 
-MODELS_DIR = Path(__file__).resolve().parents[3] / "models"
-"""The repository's ``models/`` folder (``src/stackgrasp/pipeline`` -> repository root)."""
+MODELS_DIR = Path(__file__).resolve().parents[1] / "weights"
+"""The committed model files, package data of :mod:`stackgrasp.weights` (the repository's ``models/`` points
+there), so an installed wheel finds them as an editable checkout does."""
 
 DEFAULT_WEIGHTS = {"detector": "sim-detector.pt", "grasp": "sim-grasp.pt"}
 _OPTION = {"detector": "--detector-weights", "grasp": "--grasp-weights"}
