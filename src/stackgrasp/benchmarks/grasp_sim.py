@@ -97,9 +97,10 @@ def evaluate_sim_grasps(
     mode: str = "pile",
     pipeline_config: Any = None,
     progress: bool = True,
+    backend: str | None = "torch",
 ) -> dict[str, Any]:
     """Top-1 grasps of ``grasp_weights`` executed on the top-layer objects of scenes ``first ..
-    first+scenes-1`` of ``seed``; returns ``{"objects": [...], "overall": {...}, "by_support": {...},
+    first+scenes-1`` of ``seed`` (the network on ``backend``: :func:`~stackgrasp.models.onnx.on_backend`); returns ``{"objects": [...], "overall": {...}, "by_support": {...},
     "config": {...}}`` with ``success_rate`` in [0, 1] and outcome counts.
 
     Raises:
@@ -118,7 +119,10 @@ def evaluate_sim_grasps(
     if scenes < 1 or first < 0 or seed < 0:
         raise StackgraspError(f"need scenes >= 1, first >= 0, seed >= 0; got {scenes}, {first}, {seed}")
     cfg = pipeline_config or PipelineConfig()
-    model = load_grasp_detector(grasp_weights)
+    from stackgrasp.models.onnx import on_backend
+    from stackgrasp.pipeline.models import resolve_weights
+
+    model = on_backend(load_grasp_detector(grasp_weights), resolve_weights(grasp_weights, "grasp"), backend)
     pipe = GraspPipeline(None, model, cfg, class_names=CATEGORIES)
     render = RenderConfig()
     objects: list[dict[str, Any]] = []
@@ -148,7 +152,7 @@ def evaluate_sim_grasps(
         "objects": objects,
         "overall": summary(objects),
         "by_support": {s: summary([o for o in objects if o["support"] == s]) for s in ("table", "objects")},
-        "config": {"weights": str(grasp_weights), "scenes": scenes, "first": first, "seed": seed, "mode": mode,
+        "config": {"weights": str(grasp_weights), "backend": backend or "auto", "scenes": scenes, "first": first, "seed": seed, "mode": mode,
                    "pipeline": asdict(cfg)},
     }
 

@@ -9,6 +9,7 @@ from typing import Any, TypeVar
 
 import click
 
+from stackgrasp.cli.options import backend_option
 from stackgrasp.utils.io import write_json_atomic
 
 T = TypeVar("T")
@@ -157,8 +158,9 @@ def detections_cmd(
 @_json_option
 @click.option("--angle-threshold", type=float, default=30.0, show_default=True)
 @click.option("--iou-threshold", type=float, default=0.25, show_default=True)
+@backend_option
 def grasp_model_cmd(weights: Path, data: Path, split: str, pred_out: Path | None, json_path: Path | None,
-                    angle_threshold: float, iou_threshold: float) -> None:
+                    angle_threshold: float, iou_threshold: float, backend: str) -> None:
     """Run a grasp detector on a Cornell-layout folder, write its predictions, report GPSR."""
     import time
 
@@ -168,7 +170,9 @@ def grasp_model_cmd(weights: Path, data: Path, split: str, pred_out: Path | None
     from stackgrasp.models.grasp.detector import load_grasp_model
     from stackgrasp.models.grasp.evaluation import evaluate_grasp_model
 
-    model = load_grasp_model(weights)
+    from stackgrasp.models.onnx import on_backend
+
+    model = on_backend(load_grasp_model(weights), weights, None if backend == "auto" else backend)
     ids = None
     if split == "val":
         ckpt = torch.load(weights, map_location="cpu", weights_only=True)
@@ -215,8 +219,9 @@ def grasp_model_cmd(weights: Path, data: Path, split: str, pred_out: Path | None
               help="Rank down or reject grasps whose finger landing zones hold something higher.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Write per-object results and figures here.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
+@backend_option
 def sim_grasps_cmd(weights: Path, scenes: int, seed: int, first: int, mode: str, depth_rule: str, clearance: float,
-                   grasp_depth: float, collision_aware: str, json_path: Path | None, progress: bool) -> None:
+                   grasp_depth: float, collision_aware: str, json_path: Path | None, progress: bool, backend: str) -> None:
     """Top-1 grasps of WEIGHTS on every top-layer object of held-out simulated scenes, executed by the simulated gripper.
 
     Each object's true visible box stands in for stage 1; crop, stage 2, depth and 3D are the
@@ -229,7 +234,7 @@ def sim_grasps_cmd(weights: Path, scenes: int, seed: int, first: int, mode: str,
     res = evaluate_sim_grasps(weights, scenes=scenes, seed=seed, first=first, mode=mode,
                               pipeline_config=PipelineConfig(depth_rule=depth_rule, surface_clearance_m=clearance,
                                                              grasp_depth_m=grasp_depth, collision_aware=collision_aware).validate(),
-                              progress=progress)
+                              progress=progress, backend=None if backend == "auto" else backend)
     click.echo(format_sim_grasps(res))
     if json_path is not None:
         write_json_atomic(json_path, res)

@@ -22,7 +22,9 @@ def predict_group() -> None:
 @click.option("--depth", type=click.Path(dir_okay=False, path_type=Path), help="Depth tiff for rgd/rgbd models whose png holds no depth.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), help="Grasps as JSON [default: OUT with .json].")
 @click.option("--top-k", default=5, show_default=True, help="Grasps to draw (best first).")
-def predict_grasp(image: Path, weights: Path, out_png: Path, depth: Path | None, json_path: Path | None, top_k: int) -> None:
+@backend_option
+def predict_grasp(image: Path, weights: Path, out_png: Path, depth: Path | None, json_path: Path | None, top_k: int,
+                  backend: str) -> None:
     """Best grasps on IMAGE (source pixels, degrees CCW on screen)."""
     import numpy as np
 
@@ -32,7 +34,9 @@ def predict_grasp(image: Path, weights: Path, out_png: Path, depth: Path | None,
     from stackgrasp.models.grasp.inference import predict_grasps
     from stackgrasp.visualize import draw_grasps, save_rgb
 
-    model = load_grasp_model(weights)
+    from stackgrasp.models.onnx import on_backend
+
+    model = on_backend(load_grasp_model(weights), weights, None if backend == "auto" else backend)
     sample = CornellSample(id=image.stem, image=image, depth=depth, cpos=image, cneg=None)
     x = load_cornell_input(sample, model.config.channels, model.config.depth_in_blue)
     (grasps, scores), = predict_grasps(model, [x])

@@ -40,8 +40,10 @@ __all__ = [
     "DEFAULT_OPSET",
     "OnnxInfo",
     "OnnxRuntimeForward",
+    "check_backend",
     "default_backend",
     "export_onnx",
+    "on_backend",
     "onnx_for",
     "onnx_info",
     "require_onnxruntime",
@@ -266,3 +268,11 @@ def onnx_for(model: nn.Module, weights: str | PathLike[str], opset: int = DEFAUL
             progress(f"exporting {Path(weights).name} to ONNX once: {cached}")
         export_onnx(model, cached, sha, opset)
     return cached
+
+
+def on_backend(model: nn.Module, weights: str | PathLike[str], backend: str | None) -> nn.Module:
+    """``model`` (loaded from ``weights``) as it is for ``torch``, or with its network on ONNX Runtime for
+    ``onnxruntime`` (:func:`onnx_for` + :func:`use_onnxruntime`); ``None``: :func:`default_backend`."""
+    if check_backend(backend) == "onnxruntime":
+        use_onnxruntime(model, onnx_for(model, weights), file_sha256(weights))
+    return model

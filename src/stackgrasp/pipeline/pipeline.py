@@ -427,18 +427,16 @@ def load_pipeline(detector_weights: str | PathLike[str] | None = None, grasp_wei
         wrong kind (e.g. a grasp checkpoint given as the detector) or unreadable, an unknown
         backend, or ``onnxruntime`` without the ``onnx`` extra.
     """
-    from stackgrasp.models.onnx import check_backend, onnx_for, use_onnxruntime
+    from stackgrasp.models.onnx import check_backend, on_backend
     from stackgrasp.pipeline.models import resolve_weights
-    from stackgrasp.utils.io import file_sha256
 
     cfg = (config or PipelineConfig()).validate()
     backend = check_backend(backend)
     det_path, grasp_path = resolve_weights(detector_weights, "detector"), resolve_weights(grasp_weights, "grasp")
     detector = load_detector(det_path, map_location=device)
     grasp = load_grasp_detector(grasp_path, map_location=device)
-    if backend == "onnxruntime":
-        for model, path in ((detector, det_path), (grasp, grasp_path)):
-            use_onnxruntime(model, onnx_for(model, path), file_sha256(path))
+    on_backend(detector, det_path, backend)
+    on_backend(grasp, grasp_path, backend)
     pipe = GraspPipeline(detector, grasp, cfg, device)
     pipe.backend = backend
     return pipe
