@@ -64,6 +64,7 @@ import numpy as np
 from stackgrasp.errors import StackgraspError
 from stackgrasp.loop.oracle import PERCEPTIONS
 from stackgrasp.utils.io import file_sha256, write_json_atomic
+from stackgrasp.utils.parallel import run_jobs
 
 __all__ = [
     "METRIC_KEYS",
@@ -309,13 +310,17 @@ def run_sim_benchmark(
     workers: int = 1,
     progress: bool = True,
     trial_fn: TrialFn | None = None,
+    executor: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) every trial of ``cfg`` and return the report (module docstring).
 
     Args:
         cfg: a validated config (:meth:`SimBenchConfig.validate`).
         out_dir: where trial results and run folders go (resumed when it holds some).
-        workers: processes (1 = this one); the report does not depend on it.
+        workers: processes (1 = this one), or CPUs of a local Ray instance; the report does not depend on it.
+        executor, address: ``local`` processes or ``ray`` tasks and the Ray cluster to join
+            (:func:`~stackgrasp.utils.parallel.run_jobs`); the report does not depend on them.
         trial_fn: replaces :func:`run_trial` (a picklable top-level function; tests).
     """
     if workers < 1:
@@ -338,24 +343,14 @@ def run_sim_benchmark(
 
         bar = tqdm(total=len(keys), initial=resumed, unit="trial", desc="bench sim", dynamic_ncols=True)
     try:
-        if workers == 1 or len(todo) <= 1:
-            for job in todo:
-                n, t, r = _work(job)
-                results[(n, t)] = r
-                if bar is not None:
-                    bar.update(1)
-        else:
-            import multiprocessing as mp
-
-            with mp.get_context("spawn").Pool(processes=min(workers, len(todo))) as pool:
-                for n, t, r in pool.imap_unordered(_work, todo, chunksize=1):
-                    results[(n, t)] = r
-                    if bar is not None:
-                        bar.update(1)
+        for n, t, r in run_jobs(_work, todo, workers, executor, address):
+            results[(n, t)] = r
+            if bar is not None:
+                bar.update(1)
     finally:
         if bar is not None:
             bar.close()
-    config = {**cfg.to_json(), "workers": workers, "trials_resumed": resumed, "trials_run": len(todo),
+    config = {**cfg.to_json(), "workers": workers, "executor": executor, "trials_resumed": resumed, "trials_run": len(todo),
               "wall_s": round(time.perf_counter() - t0, 1), "out": str(out)}
     return aggregate([results[k] for k in keys], config)
 

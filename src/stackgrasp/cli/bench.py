@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from stackgrasp.cli.options import avoid_failed_option, backend_option, pipeline_options
+from stackgrasp.cli.options import avoid_failed_option, backend_option, executor_options, pipeline_options
 from stackgrasp.utils.io import write_json_atomic
 
 
@@ -248,8 +248,9 @@ def bench_backends(n_frames: int, repeats: int, seed: int, detector_weights: str
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the figures as JSON.")
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), help="Draw the bar plot beside the paper's (PNG).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@executor_options
 def bench_sim(objects: str, trials: int, workers: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,
-              backend: str, seed: int, avoid_failed: bool, detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
+              backend: str, executor: str, address: str | None, seed: int, avoid_failed: bool, detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
               json_path: str | None, plot_path: str | None, quiet: bool) -> None:
     """The simulated Table 5: fresh stacked piles cleared by the loop; per pile size top-object detection,
     HGSR, declutter rate, grasp success and erroneous touches per attempt, perception time."""
@@ -265,12 +266,13 @@ def bench_sim(objects: str, trials: int, workers: int, perception: str, collisio
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
     out = out_dir or f"runs/bench-sim/{perception}-collision-{collision_aware}-seed{seed}"
-    report = run_sim_benchmark(cfg, out, workers=workers, progress=not quiet)
+    report = run_sim_benchmark(cfg, out, workers=workers, progress=not quiet, executor=executor, address=address)
     click.echo(markdown_table(report))
     c = report["config"]
     click.echo(f"perception {perception}, collision-aware {collision_aware}, depth rule {depth_rule} (clearance {clearance:g} m), "
                f"networks on {cfg.backend}, {'failures not repeated' if avoid_failed else 'failures repeated'}, seed {seed}; "
-               f"{c['trials_run']} trials run, {c['trials_resumed']} resumed, {c['wall_s']:.0f} s on {workers} worker(s); results in {out}")
+               f"{c['trials_run']} trials run, {c['trials_resumed']} resumed, {c['wall_s']:.0f} s on {workers} worker(s)"
+               f"{' (Ray)' if executor == 'ray' else ''}; results in {out}")
     if json_path:
         write_json_atomic(json_path, report)
     if plot_path:

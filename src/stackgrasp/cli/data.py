@@ -26,6 +26,7 @@ from pathlib import Path
 
 import click
 
+from stackgrasp.cli.options import executor_options
 from stackgrasp.errors import MissingFileError, StackgraspError
 from stackgrasp.utils.io import write_json_atomic
 
@@ -139,10 +140,11 @@ def data_group() -> None:
 @click.option("--val-fraction", type=float, default=0.2, show_default=True,
               help="Share of scenes (per kind) in splits/val.txt; the split is seeded with --seed.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar (stderr).")
+@executor_options
 def simulate_cmd(
     out_dir: Path, scenes: int | None, kinds_text: str | None, seed: int, workers: int, first_scene: int, min_objects: int,
     max_objects: int, top_layer_threshold: float, depth_noise: bool, light_jitter: bool, float_depth: bool,
-    grasps: bool, grasp_trials: int | None, grasp_mode: str, val_fraction: float, progress: bool,
+    grasps: bool, grasp_trials: int | None, grasp_mode: str, val_fraction: float, progress: bool, executor: str, address: str | None,
 ) -> None:
     """Simulate stacked-pile scenes into OUT (images, depth, masks, DOTA labels, scene records).
 
@@ -200,6 +202,7 @@ def simulate_cmd(
     summary = simulate_dataset(
         out_dir, scenes=scenes, workers=workers, seed=seed, kind_mix=kind_mix, scene_config=scene_config,
         render_config=render_config, grasp_config=grasp_config, progress=progress, first=first_scene,
+        executor=executor, address=address,
     )
     seconds = time.perf_counter() - t0
     generated = summary["generated"]
@@ -210,7 +213,8 @@ def simulate_cmd(
         + f", {summary['skipped']} skipped (already finished)"
     )
     if generated:
-        click.echo(f"time: {seconds:.1f} s, {seconds / generated:.2f} s per generated scene with {workers} worker(s)")
+        click.echo(f"time: {seconds:.1f} s, {seconds / generated:.2f} s per generated scene with {workers} worker(s)"
+                   + (" on Ray" if executor == "ray" else ""))
 
     splits = write_splits(out_dir, val_fraction=val_fraction, seed=seed)
     card = write_dataset_card(out_dir)

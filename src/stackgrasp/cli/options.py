@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-__all__ = ["avoid_failed_option", "backend_option", "collision_aware_option", "pipeline_options"]
+__all__ = ["avoid_failed_option", "backend_option", "collision_aware_option", "executor_options", "pipeline_options"]
 
 COLLISION_CHOICES = ("on", "off", "rank", "reject")
 """The keys of :data:`stackgrasp.loop.demo.COLLISION_CHOICES` (not imported: the CLI starts without torch)."""
@@ -49,3 +49,12 @@ avoid_failed_option = click.option(
     "--avoid-failed/--repeat-failed", "avoid_failed", default=True, show_default=True,
     help="Skip grasps that repeat one that failed and try other objects before one that failed, until the next "
          "success (--repeat-failed: the paper's loop).")
+
+
+def executor_options(f: Any) -> Any:
+    """``--executor local|ray`` and ``--address`` (:func:`stackgrasp.utils.parallel.run_jobs`)."""
+    f = click.option("--address", default=None,
+                     help="Ray cluster to join ('auto', or ray://HOST:10001) [default: start a local Ray with --workers CPUs].")(f)
+    return click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                        help="local: worker processes on this machine; ray: Ray tasks (a local instance, or the cluster "
+                             "at --address). The output does not depend on it.")(f)

@@ -38,6 +38,7 @@ from stackgrasp.simulation.grasps import GraspConfig, GraspLabel, label_grasps
 from stackgrasp.simulation.labels import ObjectLabel, instance_mask, label_objects, write_scene_dota
 from stackgrasp.simulation.objects import CATEGORIES
 from stackgrasp.simulation.scene import SCENE_KINDS, SceneConfig, make_scene
+from stackgrasp.utils.parallel import run_jobs
 
 __all__ = [
     "DATASET_FORMAT",
@@ -327,6 +328,8 @@ def simulate_dataset(
     progress: bool = True,
     on_scene: Callable[[int], None] | None = None,
     first: int = 0,
+    executor: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Generate scenes ``first .. first+scenes-1`` into ``out_dir``; finished scenes are kept (resumable).
 
@@ -336,7 +339,10 @@ def simulate_dataset(
         first: index of the first scene. Scene ``i`` depends only on ``seed`` and ``i``, so
             ``first=1200`` makes the scenes a 2400-scene dataset would add to a 1200-scene one,
             with ids that do not collide with it (a second training folder).
-        workers: worker processes (1 = in this process). The output does not depend on it.
+        workers: worker processes (1 = in this process), or CPUs of a local Ray instance. The
+            output does not depend on it.
+        executor, address: ``local`` processes or ``ray`` tasks, and the Ray cluster to join
+            (:func:`~stackgrasp.utils.parallel.run_jobs`); the output does not depend on them.
         seed: dataset seed.
         kind_mix: proportions of (single, scattered, stacked) scenes.
         grasp_config: if given, grasp labels are made with the simulated gripper (slower:
@@ -406,16 +412,8 @@ def simulate_dataset(
 
     jobs = [(i, seed, tuple(kind_mix), scfg, rcfg, grasp_config, str(out)) for i in todo]
     try:
-        if workers == 1 or len(jobs) <= 1:
-            for job in jobs:
-                done(_work(job))
-        else:
-            import multiprocessing as mp
-
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(processes=min(workers, len(jobs))) as pool:
-                for result in pool.imap_unordered(_work, jobs, chunksize=1):
-                    done(result)
+        for result in run_jobs(_work, jobs, workers, executor, address):
+            done(result)
     finally:
         if bar is not None:
             bar.close()
