@@ -213,6 +213,21 @@ def test_bite_cap_keeps_the_palm_off_a_tall_object(rule):
     assert grasp_depths(d, RECT, "corners", max_bite_m=0.04).rule == ["corners"]
 
 
+@pytest.mark.parametrize("top, z, rule", [
+    (0.6 - 0.0072, 0.598, "corners-thin"),  # a 7 mm pencil: 2 mm above the table, not 5 mm (its top edges)
+    (0.6 - 0.012, 0.6 - 0.004, "corners-thin"),  # 12 mm: 8 mm below its top
+    (0.6 - 0.03, 0.595, "corners"),  # a 3 cm object: the corners rule's 5 mm clearance is 25 mm below its top
+])
+def test_thin_objects_are_held_below_their_top_and_above_the_table(top, z, rule):
+    d = _table()
+    d[47:54, 45:56] = top
+    est = grasp_depths(d, RECT, "corners", clearance_m=0.005, max_bite_m=0.04, min_bite_m=0.008, min_clearance_m=0.002)
+    assert est.z[0] == pytest.approx(z, abs=1e-6) and est.rule == [rule]
+    assert grasp_depths(d, RECT, "corners", clearance_m=0.005).z[0] == pytest.approx(0.595)  # without it
+    d[:] = np.nan  # nothing known: nothing changes
+    assert np.isnan(grasp_depths(d, RECT, "corners", min_bite_m=0.008).z[0])
+
+
 CAM = CameraIntrinsics(200, 200, 500.0, 500.0, 99.5, 99.5)
 
 
@@ -491,6 +506,7 @@ def test_a_neighbour_inside_the_opening_is_a_sweep_collision():
 @pytest.mark.parametrize("kw, what", [
     ({"avoid_iou": 1.0}, "avoid_iou"), ({"avoid_iou": -0.1}, "avoid_iou"),
     ({"finger_length_m": 0.004}, "finger_length_m"), ({"palm_along_m": 0.0}, "palm_along_m"), ({"palm_margin_m": -0.001}, "palm_margin_m"),
+    ({"min_bite_m": -0.001}, "min_bite_m"), ({"min_clearance_m": -0.001}, "min_clearance_m"),
 ])
 def test_new_pipeline_settings_are_validated(kw, what):
     with pytest.raises(StackgraspError, match=what):

@@ -38,6 +38,10 @@ class PipelineConfig:
         collision_tolerance_m: a zone point higher than the fingertips (or a palm-footprint point
             higher than the palm) by more than this is a collision.
         finger_length_m: fingertips to the palm's underside (``None``: no palm check, no bite cap).
+        min_bite_m, min_clearance_m: the thin-object rule of :mod:`~stackgrasp.pipeline.depth`: the TCP
+            goes at least ``min_bite_m`` below the object's top but stays ``min_clearance_m`` above
+            the corners' surface (``None``: off). Top-1 success of the simulated gripper on 354 held-out
+            objects (``eval sim-grasps --scenes 138 --seed 1``, rank): 89.0 % with it, 87.0 % without.
         palm_margin_m: the TCP goes at most ``finger_length_m - palm_margin_m`` below the object's
             top (the bite cap of :mod:`~stackgrasp.pipeline.depth`).
         sweep_check: also check the strip the closing fingers sweep, off the target box
@@ -78,6 +82,8 @@ class PipelineConfig:
     collision_tolerance_m: float = 0.003
     finger_length_m: float | None = 0.045
     palm_margin_m: float = 0.005
+    min_bite_m: float | None = 0.008
+    min_clearance_m: float = 0.002
     palm_along_m: float = 0.13
     palm_across_m: float = 0.04
     sweep_check: bool = True
@@ -122,7 +128,9 @@ class PipelineConfig:
         for name in ("palm_along_m", "palm_across_m"):
             if not getattr(self, name) > 0:
                 raise StackgraspError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("palm_margin_m", "collision_tolerance_m", "opening_margin_m", "grasp_depth_m", "surface_clearance_m", "crop_margin",
+        if self.min_bite_m is not None and not self.min_bite_m >= 0:
+            raise StackgraspError(f"min_bite_m must be >= 0 (or None), got {self.min_bite_m}")
+        for name in ("palm_margin_m", "min_clearance_m", "collision_tolerance_m", "opening_margin_m", "grasp_depth_m", "surface_clearance_m", "crop_margin",
                      "depth_window_px", "max_grasps"):
             if not getattr(self, name) >= 0:
                 raise StackgraspError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -31,6 +31,13 @@ the object's top before the palm lands on it. With ``max_bite_m`` (finger length
 no rule goes deeper than the object's top inside the rectangle (as the ``top`` rule finds it)
 plus ``max_bite_m``: a tall object (a standing bottle, a box) is gripped near its top instead of
 the palm pressing on it. The result is then ``<rule>-bite``.
+
+Thin objects. With ``min_bite_m`` the fingertips go at least that far below the object's top, but
+stop at least ``min_clearance_m`` above the corners rule's surface: a pencil lying on the table
+(7 mm) is held at mid-height, 2 mm above the table, rather than by its top edges 5 mm up, where
+the closing pads squeeze it out. ``Z = min(max(Z, top + min_bite_m), surface - min_clearance_m)``
+(never shallower than before); the result is then ``<rule>-thin``. The simulated grasp labels
+place the fingertips the same way (``GraspConfig.min_bite``, 2 mm above what lies under the pads).
 """
 
 from __future__ import annotations
@@ -162,22 +169,34 @@ def grasp_depths(
     grasp_depth_m: float = 0.02,
     clearance_m: float = 0.005,
     max_bite_m: float | None = None,
+    min_bite_m: float | None = None,
+    min_clearance_m: float = 0.002,
 ) -> DepthEstimate:
     """TCP depths of rectangles ``(k, 5)`` (image px) in a depth image ``(H, W)`` metres by ``rule``.
 
     ``target_box`` ``(5,)``: the object box, which limits the ``top`` rule (and the bite cap) to the
     object's pixels. ``max_bite_m``: the deepest the TCP goes below that top (``None``: no cap).
+    ``min_bite_m``, ``min_clearance_m``: the thin-object rule (module docstring; ``None``: off).
     """
     if rule not in DEPTH_RULES:
         raise ValueError(f"depth rule must be one of {', '.join(DEPTH_RULES)}, got {rule!r}")
     r = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
     est = _rule_depths(depth, r, rule, target_box, radius, grasp_depth_m, clearance_m)
-    if max_bite_m is None or len(r) == 0:
+    if (max_bite_m is None and min_bite_m is None) or len(r) == 0:
         return est
-    deepest = object_top(depth, r, target_box) + max_bite_m
-    bite = np.isfinite(deepest) & np.isfinite(est.z) & (est.z > deepest)
-    z = np.where(bite, deepest, est.z)
-    return DepthEstimate(z, [f"{n}-bite" if b else n for n, b in zip(est.rule, bite)], est.surface)
+    top = object_top(depth, r, target_box)
+    z, names = est.z, list(est.rule)
+    if min_bite_m is not None:
+        floor = np.minimum(top + min_bite_m, est.surface - min_clearance_m)  # as deep as that, where both are known
+        thin = np.isfinite(floor) & np.isfinite(z) & (z < floor)
+        z = np.where(thin, floor, z)
+        names = [f"{n}-thin" if t else n for n, t in zip(names, thin)]
+    if max_bite_m is not None:
+        deepest = top + max_bite_m
+        bite = np.isfinite(deepest) & np.isfinite(z) & (z > deepest)
+        z = np.where(bite, deepest, z)
+        names = [f"{n}-bite" if b else n for n, b in zip(names, bite)]
+    return DepthEstimate(z, names, est.surface)
 
 
 MASK_SHIFT = 4

@@ -285,7 +285,7 @@ class GraspPipeline:
         if len(s) != len(r):
             raise StackgraspError(f"lift_grasps: {len(r)} rectangles but {len(s)} scores")
         est = grasp_depths(depth, r, cfg.depth_rule, target_box, cfg.depth_window_px, cfg.grasp_depth_m,
-                           cfg.surface_clearance_m, cfg.max_bite_m)
+                           cfg.surface_clearance_m, cfg.max_bite_m, cfg.min_bite_m, cfg.min_clearance_m)
         ok = np.isfinite(est.z) & (est.z > 0)
         counts = {"no_depth": int((~ok).sum())}
         r, s, z = r[ok], s[ok], est.z[ok]
