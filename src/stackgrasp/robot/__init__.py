@@ -6,6 +6,8 @@
   :class:`LimitedArm`, which refuses (:class:`LimitError`) any command outside the limits
   before it reaches a backend.
 * :mod:`~stackgrasp.robot.motion` -- pose checks, pose interpolation, the trapezoidal profile.
+* :mod:`~stackgrasp.robot.robotiq` -- the Robotiq 2F-85 on a UR's URCap socket (port 63352):
+  :class:`~stackgrasp.robot.robotiq.Robotiq2F85` (no extra package needed).
 * :mod:`~stackgrasp.robot.sim` -- the simulated cell (``from stackgrasp.robot.sim import SimCell,
   SimCellConfig``): arm, gripper, eye-in-hand camera, bin and the referee's ground truth.
   Not imported here, so ``import stackgrasp.robot`` needs no PyBullet.
