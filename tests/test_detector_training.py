@@ -30,7 +30,7 @@ from stackgrasp.data.detection import (
     read_split,
 )
 from stackgrasp.data.formats import write_dota_labels
-from stackgrasp.engine.config import load_config
+from stackgrasp.utils.config import load_config
 from stackgrasp.engine.detector import (
     DetectorTrainConfig,
     DetectorTrainTask,

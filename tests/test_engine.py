@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from stackgrasp.engine.config import load_config
+from stackgrasp.utils.config import load_config
 from stackgrasp.engine.grasp import GraspTrainConfig, GraspTrainTask
 from stackgrasp.engine import trainer as trainer_module
 from stackgrasp.engine.trainer import ModelEMA, Trainer, TrainConfig, lr_factor, native_bf16, resolve_amp

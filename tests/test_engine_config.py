@@ -9,7 +9,7 @@ import pytest
 
 from stackgrasp.data.cornell import CornellDataConfig
 from stackgrasp.data.transforms import GraspAugmentConfig
-from stackgrasp.engine.config import apply_overrides, dump_yaml, from_dict, load_config
+from stackgrasp.utils.config import apply_overrides, dump_yaml, from_dict, load_config
 from stackgrasp.errors import FormatError, StackgraspError
 
 

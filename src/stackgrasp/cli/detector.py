@@ -55,7 +55,7 @@ def train_detector(config_path: str | None, out_dir: str, pretrained: str | None
     epoch by validation AP50 (top-layer scoring by default) is saved as OUT/best.pt.
     Under torchrun each process trains on its share of every epoch (DDP).
     """
-    from stackgrasp.engine.config import dump_yaml, load_config
+    from stackgrasp.utils.config import dump_yaml, load_config
     from stackgrasp.engine.detector import DetectorTrainConfig, DetectorTrainTask
     from stackgrasp.engine.trainer import Trainer
 

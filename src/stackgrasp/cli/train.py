@@ -28,7 +28,7 @@ def train_grasp(config_path: str | None, out_dir: str, pretrained: str | None, r
     """
     from pathlib import Path
 
-    from stackgrasp.engine.config import dump_yaml, load_config
+    from stackgrasp.utils.config import dump_yaml, load_config
     from stackgrasp.engine.grasp import GraspTrainConfig, GraspTrainTask
     from stackgrasp.engine.trainer import Trainer
 

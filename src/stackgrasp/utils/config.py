@@ -1,4 +1,4 @@
-"""Training configs: nested dataclasses filled from a YAML file plus ``key.sub=value`` overrides.
+"""Configs as nested dataclasses filled from a YAML file plus ``key.sub=value`` overrides (training runs, the cell).
 
 ``load_config(Cls, "cfg.yaml", ["train.epochs=50", "model.backbone=resnet18"])`` reads the file,
 applies the overrides (values parsed as YAML scalars/lists, with YAML 1.2 booleans: only
