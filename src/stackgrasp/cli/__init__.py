@@ -56,7 +56,7 @@ def demo(out_dir: str | None, n_objects: int, seed: int, detector_weights: str |
 
 
 def _register() -> None:
-    from stackgrasp.cli import bench, data, eval as eval_cli, model, predict, run, train
+    from stackgrasp.cli import bench, calibrate, data, eval as eval_cli, model, predict, run, train
 
     main.add_command(data.data_group)
     main.add_command(train.train_group)
@@ -65,6 +65,7 @@ def _register() -> None:
     main.add_command(model.model_group)
     main.add_command(bench.bench_group)
     main.add_command(run.run_group)
+    main.add_command(calibrate.calibrate_group)
 
     from stackgrasp.cli import detector
 
