@@ -8,6 +8,10 @@
 * :mod:`~stackgrasp.robot.motion` -- pose checks, pose interpolation, the trapezoidal profile.
 * :mod:`~stackgrasp.robot.robotiq` -- the Robotiq 2F-85 on a UR's URCap socket (port 63352):
   :class:`~stackgrasp.robot.robotiq.Robotiq2F85` (no extra package needed).
+* :mod:`~stackgrasp.robot.realsense` -- a RealSense D415 (``pyrealsense2``, the ``robot`` extra).
+* :mod:`~stackgrasp.robot.handeye` -- eye-in-hand calibration (ChArUco, Park / Tsai);
+  :mod:`~stackgrasp.robot.handeye_sim` runs it in the simulator.
+* :mod:`~stackgrasp.robot.cell` -- ``cell.yaml``, the real cell's configuration.
 * :mod:`~stackgrasp.robot.sim` -- the simulated cell (``from stackgrasp.robot.sim import SimCell,
   SimCellConfig``): arm, gripper, eye-in-hand camera, bin and the referee's ground truth.
   Not imported here, so ``import stackgrasp.robot`` needs no PyBullet.
