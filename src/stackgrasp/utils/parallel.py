@@ -68,14 +68,14 @@ def _ray(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int, address: s
             ray.init(address=address, **kwargs)
         except (ConnectionError, RuntimeError, ValueError) as err:
             raise StackgraspError(f"could not start or reach Ray{f' at {address}' if address else ''}: {err}") from None
-    task = ray.remote(num_cpus=1)(fn)
+    task = ray.remote(num_cpus=1)(_apply)  # a plain function: Ray takes no builtins or callables as tasks
     limit = max(1, IN_FLIGHT_PER_CPU * int(ray.cluster_resources().get("CPU", workers)))
     pending: list[Any] = []
     nxt = 0
     try:
         while nxt < len(jobs) or pending:
             while nxt < len(jobs) and len(pending) < limit:
-                pending.append(task.remote(jobs[nxt]))
+                pending.append(task.remote(fn, jobs[nxt]))
                 nxt += 1
             ready, pending = ray.wait(pending, num_returns=1)
             for ref in ready:
@@ -89,3 +89,7 @@ def _ray(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int, address: s
             ray.cancel(ref, force=True)
         if started:
             ray.shutdown()
+
+
+def _apply(fn: Callable[[Any], Any], job: Any) -> Any:
+    return fn(job)
