@@ -208,6 +208,8 @@ class OnnxRuntimeForward:
         opts.intra_op_num_threads = int(threads or torch.get_num_threads())
         opts.inter_op_num_threads = 1
         opts.log_severity_level = 3
+        # no busy-waiting threads after a run: they would steal the cores from whatever runs next (torch, PyBullet)
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.info = info
         self.as_list = as_list
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
