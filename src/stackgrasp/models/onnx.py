@@ -253,10 +253,11 @@ def cache_dir() -> Path:
 
 
 def onnx_for(model: nn.Module, weights: str | PathLike[str], opset: int = DEFAULT_OPSET,
-             progress: Callable[[str], None] | None = None) -> Path:
+             progress: Callable[[str], None] | None = None, weights_sha256: str | None = None) -> Path:
     """The ONNX file of checkpoint ``weights`` (loaded as ``model``): ``weights`` with suffix ``.onnx`` when its
-    metadata names that checkpoint, else the cache's, exported on first use (module docstring)."""
-    sha = file_sha256(weights)
+    metadata names that checkpoint, else the cache's, exported on first use (module docstring).
+    ``weights_sha256``: the checkpoint's hash when the caller has it (else it is read here)."""
+    sha = weights_sha256 or file_sha256(weights)
     beside = Path(weights).with_suffix(".onnx")
     if beside.is_file():
         try:
@@ -276,5 +277,6 @@ def on_backend(model: nn.Module, weights: str | PathLike[str], backend: str | No
     """``model`` (loaded from ``weights``) as it is for ``torch``, or with its network on ONNX Runtime for
     ``onnxruntime`` (:func:`onnx_for` + :func:`use_onnxruntime`); ``None``: :func:`default_backend`."""
     if check_backend(backend) == "onnxruntime":
-        use_onnxruntime(model, onnx_for(model, weights), file_sha256(weights))
+        sha = file_sha256(weights)  # read once: it names the ONNX file and checks it
+        use_onnxruntime(model, onnx_for(model, weights, weights_sha256=sha), sha)
     return model
