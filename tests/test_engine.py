@@ -76,6 +76,14 @@ def test_train_writes_checkpoints_and_results(tiny_cornell, tmp_path):
     export_checkpoint(out / "last.pt", tmp_path / "ship.pt", half=True)
     shipped = torch.load(tmp_path / "ship.pt", weights_only=True)
     assert "train_state" not in shipped
+    # the run kept an EMA: the shipped weights are the EMA (what validation scored), not the raw ones
+    last = torch.load(out / "last.pt", weights_only=False)
+    assert shipped["weights_source"] == "ema"
+    key = "head.out.weight"
+    torch.testing.assert_close(shipped["state_dict"][key].float(), last["train_state"]["ema"][key], atol=1e-3, rtol=1e-3)
+    assert not torch.allclose(last["train_state"]["ema"][key], last["state_dict"][key])
+    raw = export_checkpoint(out / "last.pt", tmp_path / "raw.pt", half=False, use_ema=False)
+    assert raw["weights_source"] == "model" and torch.equal(raw["state_dict"][key], last["state_dict"][key])
     assert shipped["state_dict"]["head.out.weight"].dtype == torch.float16
     assert (tmp_path / "ship.pt").stat().st_size < 0.6 * (out / "last.pt").stat().st_size
     a, b = load_grasp_model(out / "last.pt"), load_grasp_model(tmp_path / "ship.pt")

@@ -149,8 +149,13 @@ def detections_cmd(
 
 
 @eval_group.command("grasp-model")
-@click.option("--weights", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Grasp-detector checkpoint (.pt).")
-@_path_option("--data", "Cornell-layout folder to run on and score against.")
+@click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), help="Grasp-detector checkpoint (.pt).")
+@click.option("--data", type=click.Path(path_type=Path), help="Cornell-layout folder to run on and score against "
+              "[with --folds: default the one the runs were trained on].")
+@click.option("--folds", "folds_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Instead of --weights: a cross-validation folder (train grasp --folds); scores each fold's "
+              "final weights on its test part and prints the fold table.")
+@click.option("--partial", is_flag=True, help="With --folds: also score unfinished or missing folds (marked PARTIAL).")
 @click.option("--split", type=click.Choice(["all", "val"]), default="all", show_default=True,
               help="all images of --data, or only the validation ids stored in the checkpoint.")
 @click.option("--pred-out", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -159,10 +164,29 @@ def detections_cmd(
 @click.option("--angle-threshold", type=float, default=30.0, show_default=True)
 @click.option("--iou-threshold", type=float, default=0.25, show_default=True)
 @backend_option
-def grasp_model_cmd(weights: Path, data: Path, split: str, pred_out: Path | None, json_path: Path | None,
-                    angle_threshold: float, iou_threshold: float, backend: str) -> None:
-    """Run a grasp detector on a Cornell-layout folder, write its predictions, report GPSR."""
+def grasp_model_cmd(weights: Path | None, data: Path | None, folds_dir: Path | None, partial: bool, split: str,
+                    pred_out: Path | None, json_path: Path | None, angle_threshold: float, iou_threshold: float,
+                    backend: str) -> None:
+    """Run a grasp detector on a Cornell-layout folder, write its predictions, report GPSR.
+
+    With --folds RUN_DIR: the k-fold figures of a cross-validation (mean and spread of GPSR).
+    """
     import time
+
+    if folds_dir is not None:
+        if weights is not None:
+            raise click.UsageError("give --weights or --folds, not both")
+        from stackgrasp.engine.crossval import evaluate_folds, format_folds
+
+        cv = _run_reporting_warnings(lambda: evaluate_folds(folds_dir, data, allow_partial=partial,
+                                                            angle_threshold=angle_threshold, iou_threshold=iou_threshold))
+        click.echo(format_folds(cv))
+        if json_path is not None:
+            write_json_atomic(json_path, cv.to_json())
+            click.echo(f"wrote {json_path}")
+        return
+    if weights is None or data is None:
+        raise click.UsageError("--weights and --data are required (or --folds RUN_DIR)")
 
     import torch
 

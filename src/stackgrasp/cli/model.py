@@ -42,13 +42,16 @@ def model_info_cmd(name: str, classes: int | None, json_path: Path | None) -> No
     help="Store conv/linear weights as int8 with one scale per output channel (about a quarter of fp32); "
     "re-measure the accuracy of the file.",
 )
-def model_export_cmd(weights: Path, out_path: Path, half: bool, int8: bool) -> None:
+@click.option("--ema/--no-ema", "use_ema", default=True, show_default=True,
+              help="From a last.pt of a run with an EMA, export the EMA weights (what its validation scored).")
+def model_export_cmd(weights: Path, out_path: Path, half: bool, int8: bool, use_ema: bool) -> None:
     """Copy a trained checkpoint (best.pt / last.pt) without training state, for shipping."""
     from stackgrasp.models.checkpoint import export_checkpoint
 
-    export_checkpoint(weights, out_path, half, int8=int8)
+    out = export_checkpoint(weights, out_path, half, int8=int8, use_ema=use_ema)
     storage = ", int8 weights" if int8 else ", fp16" if half else ""
-    click.echo(f"wrote {out_path} ({out_path.stat().st_size / 1e6:.1f} MB{storage})")
+    source = f", {out['weights_source']} weights" if "weights_source" in out else ""
+    click.echo(f"wrote {out_path} ({out_path.stat().st_size / 1e6:.1f} MB{storage}{source})")
 
 
 @model_group.command("export-onnx")

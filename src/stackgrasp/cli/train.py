@@ -18,13 +18,18 @@ def train_group() -> None:
 @click.option("--pretrained", type=click.Path(dir_okay=False), help="Local torchvision state dict for the backbone.")
 @click.option("--resume/--no-resume", default=True, show_default=True, help="Continue from OUT/last.pt when it exists.")
 @click.option("--quiet", is_flag=True, help="No progress bar or per-epoch lines.")
+@click.option("--folds", type=click.IntRange(min=2), default=None,
+              help="k-fold cross-validation: a run per fold in OUT/fold-K, then the fold table (OUT/crossval.json).")
+@click.option("--fold", "only_folds", type=int, multiple=True, help="With --folds: train only these folds (repeatable).")
 @click.argument("overrides", nargs=-1)
-def train_grasp(config_path: str | None, out_dir: str, pretrained: str | None, resume: bool, quiet: bool, overrides: tuple[str, ...]) -> None:
+def train_grasp(config_path: str | None, out_dir: str, pretrained: str | None, resume: bool, quiet: bool,
+                folds: int | None, only_folds: tuple[int, ...], overrides: tuple[str, ...]) -> None:
     """G-ResNet grasp detector on a Cornell-layout dataset.
 
     OVERRIDES are key=value pairs on the config, e.g. train.epochs=50 data.root=DIR
     model.backbone=resnet34 name=g-mobilenet-v3. Under torchrun each process trains on its
-    share of every epoch (DDP).
+    share of every epoch (DDP). With --folds K, K runs (one per held-out fold) one after the
+    other; each fold is scored on its test part with its final weights.
     """
     from pathlib import Path
 
@@ -33,6 +38,19 @@ def train_grasp(config_path: str | None, out_dir: str, pretrained: str | None, r
     from stackgrasp.engine.trainer import Trainer
 
     extra = list(overrides) + ([f"pretrained={pretrained}"] if pretrained else [])
+    if folds is not None:
+        from stackgrasp.engine.crossval import evaluate_folds, format_folds, train_folds
+        from stackgrasp.utils.io import write_json_atomic
+
+        train_folds(config_path, extra, out_dir, folds, only=only_folds or None, resume=resume, quiet=quiet)
+        cv = evaluate_folds(out_dir, allow_partial=True)
+        click.echo(format_folds(cv))
+        if cv.complete:
+            write_json_atomic(Path(out_dir) / "crossval.json", cv.to_json())
+            click.echo(f"wrote {Path(out_dir) / 'crossval.json'}")
+        return
+    if only_folds:
+        raise click.UsageError("--fold needs --folds")
     cfg = load_config(GraspTrainConfig, config_path, extra)
     task = GraspTrainTask(cfg)
     Path(out_dir).mkdir(parents=True, exist_ok=True)

@@ -50,26 +50,35 @@ class CornellDataConfig:
     val_fraction: float = 0.2
     folds: int = 0  # >0: k-fold cross-validation, `fold` is the held-out part
     fold: int = 0
+    # > 0: validate on this share of the training part (of the fold, with `folds`) and leave the
+    # held-out part out entirely: for choosing a recipe without looking at any test part
+    inner_val: float = 0.0
     seed: int = 0
     objects_file: str | None = None  # object-wise split: lines "pcdNNNN object_id"
     augment: GraspAugmentConfig = field(default_factory=GraspAugmentConfig)
 
 
-def load_cornell_input(sample: CornellSample, channels: str, depth_in_blue: bool) -> np.ndarray:
-    """``(H, W, C)`` float32 in ``[0, 1]`` with the configured channels."""
+def load_cornell_input(sample: CornellSample, channels: str, depth_in_blue: bool, as_uint8: bool = False) -> np.ndarray:
+    """``(H, W, C)`` float32 in ``[0, 1]`` with the configured channels.
+
+    ``as_uint8``: where the input is the png alone (``rgb``, or ``rgd`` with ``depth_in_blue``),
+    return its uint8 pixels instead (``/ 255`` gives the float input exactly; a quarter of the
+    memory, for large sets kept in memory); inputs with a depth tiff stay float32.
+    """
     if sample.image is None:
         raise FormatError(sample.cpos, f"no image pcdNNNNr.png found for {sample.id}")
-    rgb = read_cornell_image(sample.image).astype(np.float32) / 255.0
+    png = read_cornell_image(sample.image)
+    rgb = png.astype(np.float32) / 255.0
     if channels == "rgb":
         if depth_in_blue:
             raise StackgraspError("channels=rgb but depth_in_blue=true: these images have no blue channel")
-        return rgb
+        return png if as_uint8 else rgb
     if channels not in ("rgd", "rgbd"):
         raise StackgraspError(f"channels must be rgb, rgd or rgbd, got {channels!r}")
     if depth_in_blue:
         if channels == "rgbd":
             raise StackgraspError("channels=rgbd needs depth tiffs; these images hold depth in the blue channel (use rgd)")
-        return rgb
+        return png if as_uint8 else rgb
     if sample.depth is None:
         raise FormatError(
             sample.image,
@@ -82,6 +91,30 @@ def load_cornell_input(sample: CornellSample, channels: str, depth_in_blue: bool
     if channels == "rgd":
         return np.dstack([rgb[..., 0], rgb[..., 1], depth])
     return np.dstack([rgb, depth])
+
+
+class StoredImages(Sequence):
+    """Images kept in memory as loaded (uint8 or float32), served as float32 in ``[0, 1]``;
+    indexing by a slice gives a list."""
+
+    def __init__(self, stored: list[np.ndarray]):
+        self._stored = stored
+
+    def __len__(self) -> int:
+        return len(self._stored)
+
+    @staticmethod
+    def _float(a: np.ndarray) -> np.ndarray:
+        return a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else a
+
+    def __getitem__(self, index):  # type: ignore[override]
+        if isinstance(index, slice):
+            return [self._float(a) for a in self._stored[index]]
+        return self._float(self._stored[index])
+
+    def shape(self, index: int) -> tuple[int, ...]:
+        """Shape of image ``index`` without converting it."""
+        return self._stored[index].shape
 
 
 class CornellGraspDataset(Dataset):
@@ -114,7 +147,7 @@ class CornellGraspDataset(Dataset):
         self.train = augment is not None
         self.seed = seed
         self.epoch = 0
-        self.images = [load_cornell_input(s, channels, depth_in_blue) for s in self.samples]
+        self.images = StoredImages([load_cornell_input(s, channels, depth_in_blue, as_uint8=True) for s in self.samples])
         self.grasps = [read_cornell_rects(s.cpos).rects for s in self.samples]
         depth_channel = 2 if channels == "rgd" else (3 if channels == "rgbd" else None)
         colour = (0, 1) if channels == "rgd" else (0, 1, 2)
@@ -128,7 +161,7 @@ class CornellGraspDataset(Dataset):
 
     def base_matrix(self, index: int) -> np.ndarray:
         """The deterministic crop + resize of sample ``index`` (source -> input pixels)."""
-        h, w = self.images[index].shape[:2]
+        h, w = self.images.shape(index)[:2]
         return crop_resize_matrix((h, w), self.crop_size, self.input_size)
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -230,6 +263,13 @@ def split_samples(samples: Sequence[CornellSample], cfg: CornellDataConfig) -> t
         va = set(va_keys)
         train = sorted(i for i, g in groups.items() if g not in va)
         val = sorted(i for i, g in groups.items() if g in va)
+    if cfg.inner_val:
+        # the same grouping again, inside the training part; the held-out part is dropped
+        keys = sorted({groups[i] for i in train})
+        _, va_keys = image_wise_split(keys, cfg.inner_val, cfg.seed + 1)
+        va = set(va_keys)
+        val = sorted(i for i in train if groups[i] in va)
+        train = sorted(i for i in train if groups[i] not in va)
     return [by_id[i] for i in train], [by_id[i] for i in val]
 
 

@@ -122,6 +122,7 @@ class GraspTrainTask:
             half=half,
             split={
                 "train_ids_sha": split_digest([s.id for s in self.train_samples]),
+                "train_images": len(self.train_samples),
                 "val_ids": [s.id for s in self.val_samples],
             },
         )

@@ -60,10 +60,11 @@ def dequantize_int8(q: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
 
 def load_weights(model: nn.Module, ckpt: dict[str, Any], path: str | PathLike[str]) -> nn.Module:
     """Load ``ckpt['state_dict']`` (fp32, fp16, or int8 weights with ``ckpt['int8_scales']``)
-    into ``model``; returns it in eval mode."""
+    into ``model``; returns it in eval mode. A training run's ``last.pt`` gives its EMA weights
+    when it kept an EMA (:func:`training_weights`), as its validation and its export do."""
     scales = ckpt.get(INT8_SCALES) or {}
     state = {}
-    for k, v in ckpt["state_dict"].items():
+    for k, v in training_weights(ckpt)[0].items():
         if k in scales:
             if v.dtype != torch.int8 or scales[k].shape != (v.shape[0],):
                 raise StackgraspError(f"{path}: int8 weight {k!r} does not match its scales")
@@ -79,12 +80,25 @@ def load_weights(model: nn.Module, ckpt: dict[str, Any], path: str | PathLike[st
     return model.eval()
 
 
+def training_weights(ckpt: dict[str, Any], use_ema: bool = True) -> tuple[dict[str, torch.Tensor], str]:
+    """The weights a checkpoint of a training run stands for, and where they came from:
+    the EMA of the weights when the run kept one (the weights its validation scored) and
+    ``use_ema``, else the raw ``state_dict`` (``'ema'`` or ``'model'``)."""
+    ema = (ckpt.get("train_state") or {}).get("ema")
+    if use_ema and ema is not None:
+        return dict(ema), "ema"
+    return dict(ckpt["state_dict"]), "model"
+
+
 def export_checkpoint(
-    src: str | PathLike[str], dst: str | PathLike[str], half: bool = True, int8: bool = False
+    src: str | PathLike[str], dst: str | PathLike[str], half: bool = True, int8: bool = False, use_ema: bool = True
 ) -> dict[str, Any]:
     """Copy a checkpoint of either stage without its training state, weights in fp16 when
     ``half`` (geometry buffers such as anchors stay fp32); written atomically. Returns the
     exported dict.
+
+    A ``last.pt`` of a run with an EMA exports the EMA weights (what its validation scored)
+    unless ``use_ema`` is false; ``weights_source`` in the result says which.
 
     ``int8`` also stores every conv / linear weight (floating, 2 or more dimensions) as int8 with
     one scale per output channel (:func:`quantize_int8`): about a quarter of the fp32 size. The
@@ -98,9 +112,12 @@ def export_checkpoint(
         raise StackgraspError(f"{src}: not a readable checkpoint ({err})") from err
     if not isinstance(ckpt, dict) or not str(ckpt.get("kind", "")).startswith("stackgrasp."):
         raise StackgraspError(f"{src}: not a stackgrasp checkpoint")
+    source, out_source = training_weights(ckpt, use_ema)
     out = {k: v for k, v in ckpt.items() if k != "train_state"}
+    if "train_state" in ckpt:
+        out["weights_source"] = out_source
     state, scales = {}, {}
-    for k, v in ckpt["state_dict"].items():
+    for k, v in source.items():
         if not v.is_floating_point() or "anchor" in k:  # geometry buffers are never rounded
             state[k] = v
         elif int8 and v.ndim >= 2:

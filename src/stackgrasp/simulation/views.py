@@ -23,7 +23,8 @@ carried into each view through 3D:
 * **Depth as Cornell's blue channel.** The real set (``cornell-rgd-224``, Chu et al.'s R,G,D
   images) holds depth in the png's blue channel: the table near 200-230, objects darker the
   higher they stand, 0 where the sensor had no reading. The rendered depth gets D415-like
-  noise and holes (:func:`~stackgrasp.simulation.camera.add_depth_noise`), is turned into
+  noise and holes (:func:`~stackgrasp.simulation.camera.add_depth_noise`; dark pixels, which
+  active-stereo sensors often miss, drop out with a chance drawn from ``dark_hole_p``), is turned into
   height above the table plane, and encoded as
   ``blue = level - gain * height_mm`` (``level``, ``gain`` drawn per view from
   ``table_level`` and ``gain_per_mm``), mixed with a share ``colour_mix`` of the rendered
@@ -72,7 +73,9 @@ class ViewConfig:
     depth_noise: bool = True
     table_level: tuple[float, float] = (195.0, 228.0)  # blue of the table
     gain_per_mm: tuple[float, float] = (3.0, 10.0)  # blue levels per mm of height
-    colour_mix: tuple[float, float] = (0.0, 0.3)  # share of the rendered blue
+    colour_mix: tuple[float, float] = (0.0, 0.1)  # share of the rendered blue
+    dark_hole_p: tuple[float, float] = (0.0, 0.5)  # chance a dark pixel has no depth (IR-absorbing surfaces)
+    dark_level: float = 50.0  # mean RGB below which a pixel is dark
     speckle: tuple[float, float] = (1.0, 6.0)  # std of per-pixel blue noise (levels)
     off_table_level: tuple[float, float] = (90.0, 200.0)  # blue beyond the table's edge
     min_visible_fraction: float = 0.6  # of the object's pixels in this view vs. a view centred on it
@@ -82,7 +85,8 @@ class ViewConfig:
             raise StackgraspError(f"views_per_object must be >= 1, got {self.views_per_object}")
         if self.image_size < 32:
             raise StackgraspError(f"image_size must be >= 32 px, got {self.image_size}")
-        for name in ("field_m", "distance_m", "table_level", "gain_per_mm", "colour_mix", "speckle", "off_table_level"):
+        for name in ("field_m", "distance_m", "table_level", "gain_per_mm", "colour_mix", "speckle", "off_table_level",
+                     "dark_hole_p"):
             lo, hi = getattr(self, name)
             if not lo <= hi:
                 raise StackgraspError(f"{name}: expected low <= high, got ({lo}, {hi})")
@@ -270,6 +274,9 @@ def _render_scene(job: _SceneJob) -> dict[str, Any]:
                     scale = (K[0, 0] / draws["distance_m"]) / (K0[0, 0] / float(T0[2, 3] - top_z))
                     expected = obj["visible_pixels"] * scale**2
                     depth = add_depth_noise(frame.depth, rng, intr.fx) if cfg.depth_noise else frame.depth
+                    dark_p = rng.uniform(*cfg.dark_hole_p)
+                    dark = frame.rgb.mean(-1) < cfg.dark_level
+                    depth = np.where(dark & (rng.random(depth.shape) < dark_p), 0.0, depth)
                     if seen < cfg.min_visible_fraction * expected:
                         continue
                     vis_rects = project_corners(world_corners, K, T)
@@ -297,6 +304,7 @@ def _render_scene(job: _SceneJob) -> dict[str, Any]:
                         "category": obj["category"], "object": f"{index:05d}-{obj['instance_id']}",
                         "K": K.tolist(), "T_world_cam": T.tolist(), "white_table": bool(white),
                         "positives": int((inside & success).sum()), "negatives": int((inside & ~success).sum()),
+                        "depth_dark_hole_p": float(dark_p),
                         **{f"view_{a}": float(b) for a, b in draws.items()}, **{f"depth_{a}": float(b) for a, b in enc.items()},
                     }
                     k += 1
