@@ -370,3 +370,26 @@ def test_read_object_map_errors_name_file_and_line(tmp_path):
         read_object_map(bad)
     with pytest.raises(FormatError, match="not found"):
         read_object_map(tmp_path / "missing.txt")
+
+
+def test_epoch_subset_draws_a_fresh_share_each_epoch(tiny_cornell):
+    from stackgrasp.data.cornell import EpochSubset
+    from stackgrasp.data.formats import find_cornell_samples
+
+    base = CornellGraspDataset(find_cornell_samples(tiny_cornell), channels="rgd", depth_in_blue=True, input_size=64)
+    sub = EpochSubset(base, 0.25, seed=3)
+    assert len(sub) == 2  # ceil(0.25 * 8)
+    shares = []
+    for e in range(6):
+        sub.set_epoch(e)
+        assert len(set(sub.indices.tolist())) == 2 and base.epoch == e
+        shares.append(tuple(sub.indices.tolist()))
+    assert len(set(shares)) > 1
+    again = EpochSubset(base, 0.25, seed=3)
+    again.set_epoch(4)
+    assert tuple(again.indices.tolist()) == shares[4]
+    x, _ = sub[1]
+    y, _ = base[int(sub.indices[1])]
+    assert torch.equal(x, y)
+    with pytest.raises(StackgraspError, match="epoch_fraction"):
+        EpochSubset(base, 0.0)

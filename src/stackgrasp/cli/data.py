@@ -363,6 +363,33 @@ def export_grasps_cmd(dataset: Path, out_dir: Path, crop_size: int, margin: floa
                "index.json maps them to scenes)")
 
 
+@data_group.command("render-views")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Cornell-layout output folder (R,G,D pngs).")
+@click.option("--views", type=int, default=12, show_default=True, help="Random views per top-layer object.")
+@click.option("--size", type=int, default=224, show_default=True, help="Side of the written images in pixels.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the randomisation.")
+@click.option("--workers", type=int, default=1, show_default=True, help="Local worker processes.")
+@click.option("--scenes", type=int, default=None, help="Only the first N scenes of DATASET.")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def render_views_cmd(dataset: Path, out_dir: Path, views: int, size: int, seed: int, workers: int, scenes: int | None,
+                     progress: bool) -> None:
+    """Stage-2 pretraining set: domain-randomised views of DATASET's grasp-labelled objects, in Cornell's R,G,D layout.
+
+    Every top-layer object with a successful trial is rendered again from --views random cameras
+    (height, tilt, roll, offset), lights, colours and depth noise; its validated grasps are
+    carried into each view through 3D, and depth goes into the blue channel as in the real
+    cornell-rgd-224 set. Resumes when run again with the same settings.
+    """
+    from stackgrasp.simulation.views import ViewConfig, render_pretraining_views
+
+    _existing_dir(dataset, "a simulated dataset")
+    _check(workers >= 1, f"--workers must be >= 1, got {workers}")
+    n = render_pretraining_views(dataset, out_dir, ViewConfig(views_per_object=views, image_size=size), seed=seed,
+                                 workers=workers, scenes=scenes, progress=progress)
+    click.echo(f"{n} samples in {out_dir} (Cornell layout, {size}x{size} R,G,D; objects.txt for an object-wise split)")
+
+
 @data_group.command("card")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--json", "json_path", type=click.Path(path_type=Path), default=None,

@@ -53,6 +53,9 @@ class CornellDataConfig:
     # > 0: validate on this share of the training part (of the fold, with `folds`) and leave the
     # held-out part out entirely: for choosing a recipe without looking at any test part
     inner_val: float = 0.0
+    # < 1: an epoch is this seeded-random share of the training set, another share each epoch
+    # (for large sets: a checkpoint, a validation and a resume point every fraction of a pass)
+    epoch_fraction: float = 1.0
     seed: int = 0
     objects_file: str | None = None  # object-wise split: lines "pcdNNNN object_id"
     augment: GraspAugmentConfig = field(default_factory=GraspAugmentConfig)
@@ -179,6 +182,29 @@ class CornellGraspDataset(Dataset):
         return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1), dtype=np.float32)), torch.from_numpy(
             g.astype(np.float32)
         )
+
+
+class EpochSubset(Dataset):
+    """Each epoch, a seeded-random ``fraction`` of ``base`` (``ceil(fraction * N)`` samples);
+    the shares of consecutive epochs differ, and epoch ``e``'s share depends only on ``(seed, e)``."""
+
+    def __init__(self, base: CornellGraspDataset, fraction: float, seed: int = 0):
+        if not 0 < fraction <= 1:
+            raise StackgraspError(f"epoch_fraction must be in (0, 1], got {fraction}")
+        self.base = base
+        self.seed = seed
+        self.size = max(1, int(np.ceil(fraction * len(base))))
+        self.set_epoch(0)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.base.set_epoch(epoch)
+        self.indices = np.random.default_rng([self.seed, 7919, epoch]).permutation(len(self.base))[: self.size]
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.base[int(self.indices[index])]
 
 
 def collate_grasps(batch: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, list[torch.Tensor]]:

@@ -12,6 +12,7 @@ from torch import nn
 from stackgrasp.data.cornell import (
     CornellDataConfig,
     CornellGraspDataset,
+    EpochSubset,
     collate_grasps,
     load_cornell_splits,
     split_digest,
@@ -97,7 +98,9 @@ class GraspTrainTask:
             load_weights(model, self._init, self.cfg.weights).train()
         return model
 
-    def train_dataset(self) -> CornellGraspDataset:
+    def train_dataset(self) -> CornellGraspDataset | EpochSubset:
+        if self.cfg.data.epoch_fraction < 1:
+            return EpochSubset(self._train, self.cfg.data.epoch_fraction, self.cfg.data.seed)
         return self._train
 
     def collate(self, batch):
