@@ -101,3 +101,27 @@ def test_summary_by_hand():
     assert cv.mean == pytest.approx(2 / 3)
     assert cv.std == pytest.approx(np.std([1.0, 1 / 3], ddof=1))
     assert cv.pooled == pytest.approx(3 / 5)
+
+
+def test_split_all_trains_on_every_image_without_validation(tiny_cornell, tmp_path):
+    from stackgrasp.engine.grasp import GraspTrainConfig, GraspTrainTask
+    from stackgrasp.engine.trainer import Trainer
+    from stackgrasp.utils.config import load_config
+
+    base = [*TINY, f"data.root={tiny_cornell}", "data.split=all"]
+    with pytest.raises(StackgraspError, match="val_every=0"):
+        GraspTrainTask(load_config(GraspTrainConfig, None, base))
+    with pytest.raises(StackgraspError, match="does not combine"):
+        GraspTrainTask(load_config(GraspTrainConfig, None, [*base, "data.folds=3", "train.val_every=0"]))
+    cfg = load_config(GraspTrainConfig, None, [*base, "train.val_every=0"])
+    task = GraspTrainTask(cfg)
+    assert len(task.train_samples) == len(find_cornell_samples(tiny_cornell)) and not task.val_samples
+    out = tmp_path / "all"
+    res = Trainer(task, cfg.train, out, quiet=True).run()
+    assert (out / "last.pt").is_file() and not (out / "best.pt").exists()
+    assert all("val_gpsr" not in h for h in res["history"])
+    ckpt = torch.load(out / "last.pt", weights_only=False)
+    assert ckpt["split"]["val_ids"] == [] and ckpt["split"]["train_images"] == len(task.train_samples)
+    bad = load_config(GraspTrainConfig, None, [*base, "train.val_every=-1"])
+    with pytest.raises(StackgraspError, match="val_every must be >= 0"):
+        Trainer(GraspTrainTask(load_config(GraspTrainConfig, None, [*base, "train.val_every=0"])), bad.train, tmp_path / "neg", quiet=True).run()

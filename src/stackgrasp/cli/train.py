@@ -56,4 +56,7 @@ def train_grasp(config_path: str | None, out_dir: str, pretrained: str | None, r
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     write_text_atomic(Path(out_dir) / "config.yaml", dump_yaml(cfg))
     result = Trainer(task, cfg.train, out_dir, resume=resume, quiet=quiet).run()
-    click.echo(f"best validation GPSR {result['best_fitness']:.4f}; weights: {Path(out_dir) / 'best.pt'}")
+    if cfg.train.val_every == 0:
+        click.echo(f"trained without validation (train.val_every=0); weights: {Path(out_dir) / 'last.pt'}")
+    else:
+        click.echo(f"best validation GPSR {result['best_fitness']:.4f}; weights: {Path(out_dir) / 'best.pt'}")

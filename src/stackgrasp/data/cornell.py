@@ -46,7 +46,7 @@ class CornellDataConfig:
     """
 
     root: str = ""
-    split: str = "image"  # image | object
+    split: str = "image"  # image | object | all (no validation: needs train.val_every=0)
     val_fraction: float = 0.2
     folds: int = 0  # >0: k-fold cross-validation, `fold` is the held-out part
     fold: int = 0
@@ -264,6 +264,11 @@ def read_object_map(path: str | PathLike[str]) -> dict[str, str]:
 def split_samples(samples: Sequence[CornellSample], cfg: CornellDataConfig) -> tuple[list[CornellSample], list[CornellSample]]:
     """Train / val samples by the config's split (image-wise or object-wise, optional k-fold)."""
     by_id = {s.id: s for s in samples}
+    if cfg.split == "all":
+        # every image trains, none validates (the final model of a recipe chosen elsewhere)
+        if cfg.folds or cfg.inner_val:
+            raise StackgraspError("split=all has no held-out part: it does not combine with folds or inner_val")
+        return [by_id[i] for i in sorted(by_id)], []
     if cfg.split == "image":
         groups = {i: i for i in by_id}
     elif cfg.split == "object":
@@ -278,7 +283,7 @@ def split_samples(samples: Sequence[CornellSample], cfg: CornellDataConfig) -> t
             raise StackgraspError(f"{cfg.objects_file}: no object id for {len(missing)} images (first: {missing[:3]})")
         groups = {i: omap[i] for i in by_id}
     else:
-        raise StackgraspError(f"split must be 'image' or 'object', got {cfg.split!r}")
+        raise StackgraspError(f"split must be 'image', 'object' or 'all', got {cfg.split!r}")
     if cfg.folds:
         train, val = kfold_split(groups, cfg.folds, cfg.fold, cfg.seed)
     elif cfg.split == "image":

@@ -54,7 +54,9 @@ class GraspTrainTask:
         self.model_cfg = cfg.model_config()
         self.model_cfg.validate()
         self.train_samples, self.val_samples = load_cornell_splits(cfg.data)
-        if not self.train_samples or not self.val_samples:
+        if cfg.data.split == "all" and self.train_samples and cfg.train.val_every != 0:
+            raise StackgraspError("data.split=all leaves no validation images: set train.val_every=0")
+        if not self.train_samples or (not self.val_samples and cfg.data.split != "all"):
             raise StackgraspError(
                 f"split of {cfg.data.root} gave {len(self.train_samples)} training and {len(self.val_samples)} validation images"
             )

@@ -52,7 +52,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
     threads: int = 0  # torch intra-op threads on CPU; 0 = leave as is
-    val_every: int = 1
+    val_every: int = 1  # validate every N epochs and after the last; 0 = never (no best.pt)
 
 
 AMP_MODES = ("auto", "bf16", "off")
@@ -241,6 +241,8 @@ class Trainer:
         cfg = self.cfg
         device = self._device()
         amp = resolve_amp(cfg.amp, device)  # a bad value fails before any work
+        if cfg.val_every < 0:
+            raise StackgraspError(f"train.val_every must be >= 0 (0: never validate), got {cfg.val_every}")
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self._init_distributed(device)
@@ -330,7 +332,7 @@ class Trainer:
                     **{f"train_{k}": v / steps for k, v in sums.items()},
                 }
                 last_epoch = epoch + 1 == cfg.epochs
-                if self.is_main and ((epoch + 1) % cfg.val_every == 0 or last_epoch):
+                if self.is_main and cfg.val_every > 0 and ((epoch + 1) % cfg.val_every == 0 or last_epoch):
                     eval_model = self._eval_model(model, ema)
                     t1 = time.perf_counter()
                     metrics = self.task.evaluate(eval_model, device)
