@@ -543,3 +543,78 @@ def test_object_top_is_the_min_over_the_rectangles_pixels_up_to_the_boundary_one
         assert inner == np.inf
     else:
         assert outer <= top <= inner
+
+
+# --- too-wide grasps re-centred on what they straddle (collision.centre_in_stroke)
+
+
+def _box_depth(cx: float, cy: float, w_px: float, h_px: float, theta: float, top: float = 0.55) -> np.ndarray:
+    """Table at 0.6 m with a box of top ``top`` (metres), centred (cx, cy), w along theta (degrees CCW)."""
+    import cv2
+
+    from stackgrasp.geometry import rbox_to_corners
+
+    d = _table(0.6, 200)
+    mask = np.zeros((200, 200), np.uint8)
+    cv2.fillPoly(mask, [np.rint(rbox_to_corners(np.array([cx, cy, w_px, h_px, theta]))).astype(np.int32)], 1)
+    d[mask > 0] = top
+    return d
+
+
+def test_a_too_wide_grasp_is_centred_on_the_box_it_straddles():
+    from stackgrasp.pipeline.collision import centre_in_stroke
+
+    # z 0.57 m, f 500: 1.14 mm/px; the stroke (85 mm) is 74.6 px; the box is 60 px (68 mm) wide, x 70..130
+    d = _box_depth(100.0, 100.0, 60.0, 30.0, 0.0)
+    rect = np.array([[108.0, 101.0, 90.0, 12.0, 0.0]])  # 102.6 mm: too wide, and 8 px off the middle
+    z = np.array([0.57])
+    out, moved = centre_in_stroke(d, rect, z, CAM)
+    assert moved[0]
+    assert out[0, 0] == pytest.approx(100.0, abs=1.0) and out[0, 1] == pytest.approx(101.0)  # moved along x only
+    assert out[0, 2] * 0.57 / 500 == pytest.approx(0.085, rel=1e-6) and out[0, 4] == 0.0
+    # the fingers now land on the table either side
+    assert zone_clearance(d, out, z, np.array([0.085]), CAM)[0] == pytest.approx(0.6 - 0.57, abs=1e-6)
+    assert zone_clearance(d, rect, z, np.array([0.085]), CAM)[0] < 0  # as predicted, one finger on the box
+
+    # left alone: a box wider than the stroke, a centre off the object, a grasp that fits
+    # a box 80 px wide: 88 mm at its top's depth (0.55 m), + 2 x 1 mm fit margin > 85 mm; its run lies
+    # inside the line looked at, so it is the width that refuses it
+    wide = _box_depth(100.0, 100.0, 80.0, 30.0, 0.0)
+    assert not centre_in_stroke(wide, np.array([[101.0, 101.0, 90.0, 12.0, 0.0]]), z, CAM)[1][0]
+    narrower = _box_depth(100.0, 100.0, 74.0, 30.0, 0.0)  # 81.4 mm + 2 mm: fits
+    assert centre_in_stroke(narrower, np.array([[101.0, 101.0, 90.0, 12.0, 0.0]]), z, CAM)[1][0]
+    off = np.array([[150.0, 101.0, 90.0, 12.0, 0.0]])
+    assert not centre_in_stroke(d, off, z, CAM)[1][0]
+    fits = np.array([[108.0, 101.0, 70.0, 12.0, 0.0]])
+    o, m = centre_in_stroke(d, fits, z, CAM)
+    assert not m[0] and np.array_equal(o, fits)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(20, 66), st.floats(0, 179.9), st.floats(-12, 12), st.floats(-4, 4))
+def test_a_centred_grasp_lands_both_fingers_off_the_box(width_px, theta, shift, across):
+    from stackgrasp.pipeline.collision import centre_in_stroke
+
+    d = _box_depth(100.0, 100.0, width_px, 24.0, theta)
+    t = math.radians(theta)
+    along, normal = np.array([math.cos(t), -math.sin(t)]), np.array([-math.sin(t), -math.cos(t)])
+    c = np.array([100.0, 100.0]) + shift * along + across * normal
+    rect = np.array([[c[0], c[1], 95.0, 12.0, theta]])
+    z = np.array([0.57])
+    out, moved = centre_in_stroke(d, rect, z, CAM)
+    assert moved[0]  # every box here fits: 66 px = 75 mm, with room for the rasterised edges
+    # the rule's promise: both landing zones (at the stroke) are clear of the box, within the tolerance
+    clear = zone_clearance(d, out, z, np.array([0.085]), CAM)[0]
+    assert clear >= -0.003
+    # and it moved only along the closing line
+    assert abs(float((out[0, :2] - rect[0, :2]) @ normal)) < 1e-9
+
+
+def test_the_pipeline_centres_too_wide_grasps_by_default():
+    d = _box_depth(100.0, 100.0, 60.0, 30.0, 0.0)
+    pipe = _pipeline(IMAGE_RECTS, SCORES)[0]
+    rect = np.array([[108.0, 101.0, 90.0, 12.0, 0.0]])
+    g = pipe.lift_grasps(rect, np.array([0.9]), d, CAM, T_TOP_DOWN)[0]
+    assert not g.too_wide and g.opening_m == pytest.approx(0.085) and g.rect_px[0] == pytest.approx(100.0, abs=1.0)
+    g_off = _pipeline(IMAGE_RECTS, SCORES, centre_too_wide=False)[0].lift_grasps(rect, np.array([0.9]), d, CAM, T_TOP_DOWN)[0]
+    assert g_off.too_wide and g_off.rect_px[0] == 108.0

@@ -24,6 +24,17 @@ no sweep). ``clearance < -tolerance`` is a **collision**. A zone without a valid
 clearance is NaN and it does not count as a collision. Zones are sampled on a grid about one
 pixel apart (the same number of samples per zone for all grasps, so it is one NumPy gather).
 
+Too wide. A rectangle whose opening exceeds the stroke cannot be executed as predicted: the
+opening is clamped, and any centring error lands a finger on the object. :func:`centre_in_stroke`
+looks at the depth along the closing line (each position's highest point across the finger
+width): the run of positions higher than the fingertips (by more than the tolerance) that holds
+the centre is what the fingers must straddle. When that run, plus ``fit_margin_m`` on each side,
+fits in the stroke (its extent measured in metres, each point back-projected at its own depth),
+the rectangle is moved along its closing direction to the run's middle and given the stroke as
+its opening, at the same TCP depth; otherwise (the object is wider than the stroke, the centre is
+not on it, or the line leaves the image) it is left as it is. Positions without depth count as
+lower than the fingertips.
+
 Modes (``collision_aware``): ``off`` reports clearance and collision and keeps the order;
 ``reject`` drops colliding grasps; ``rank`` moves them after the clear ones, keeping the order
 (by score) within each group.
@@ -36,7 +47,8 @@ import numpy as np
 from stackgrasp.pipeline.depth import sample_depth
 from stackgrasp.pipeline.frames import Pinhole, metres_per_pixel
 
-__all__ = ["COLLISION_MODES", "collision_order", "finger_zones", "palm_clearance", "sweep_clearance", "zone_clearance"]
+__all__ = ["COLLISION_MODES", "centre_in_stroke", "collision_order", "finger_zones", "palm_clearance", "sweep_clearance",
+           "zone_clearance"]
 
 COLLISION_MODES = ("off", "reject", "rank")
 FOOTPRINT_STEP_PX = 2.0
@@ -192,3 +204,118 @@ def collision_order(collision: np.ndarray, mode: str) -> np.ndarray:
     if mode == "rank":
         return np.concatenate([idx[~c], idx[c]])
     raise ValueError(f"collision_aware must be one of {', '.join(COLLISION_MODES)}, got {mode!r}")
+
+
+def centre_in_stroke(
+    depth: np.ndarray, rects: np.ndarray, z: np.ndarray, intr: Pinhole, stroke_m: float = 0.085,
+    finger_width_m: float = 0.022, finger_thickness_m: float = 0.008, tolerance_m: float = 0.003,
+    fit_margin_m: float = 0.001,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Re-centre too-wide grasps on what they straddle (module rule "Too wide").
+
+    Args:
+        depth: ``(H, W)`` metres, 0 / NaN = missing.
+        rects: ``(k, 5)`` grasp rectangles in image pixels; only those whose ``w`` at ``z``
+            exceeds ``stroke_m`` are considered.
+        z: ``(k,)`` TCP (fingertip) depths in metres.
+        stroke_m: the gripper's widest opening (metres).
+        finger_width_m: the band across the closing line that is looked at (metres).
+        finger_thickness_m: the line reaches this far beyond the stroke on each side (metres).
+        tolerance_m: a position is part of the object when higher than the fingertips by more than this.
+        fit_margin_m: the run plus this on each side must fit in the stroke (metres; a run is
+            measured to about a pixel).
+
+    Returns:
+        ``(rects', moved)``: ``(k, 5)`` rectangles, the moved ones with their new centre and
+        ``w`` the stroke in pixels (just under it, so the opening is the stroke); ``(k,)`` bool.
+    """
+    from stackgrasp.pipeline.frames import closing_direction_cam
+
+    r = np.asarray(rects, dtype=np.float64).reshape(-1, 5).copy()
+    z = np.asarray(z, dtype=np.float64).reshape(-1)
+    moved = np.zeros(len(r), dtype=bool)
+    if len(r) == 0:
+        return r, moved
+    mpp = metres_per_pixel(r[:, 4], z, intr)
+    mpp_across = metres_per_pixel(r[:, 4] + 90.0, z, intr)
+    wide = np.isfinite(mpp) & (mpp > 0) & (r[:, 2] * mpp > stroke_m)
+    t = np.radians(r[:, 4])
+    d = np.stack([np.cos(t), -np.sin(t)], -1)
+    n = np.stack([-np.sin(t), -np.cos(t)], -1)
+    close3 = closing_direction_cam(r[:, 4], intr)  # (k, 3) unit, camera frame
+    for i in np.flatnonzero(wide):
+        reach = int(np.ceil((stroke_m / 2 + finger_thickness_m) / mpp[i]))
+        offs = np.arange(-reach, reach + 1, dtype=np.float64)
+        band = np.linspace(-0.5, 0.5, max(int(np.ceil(finger_width_m / mpp_across[i])) + 1, 2)) * finger_width_m / mpp_across[i]
+        pts = r[i, :2] + offs[:, None, None] * d[i] + band[None, :, None] * n[i]  # (positions, band, 2)
+        vals = sample_depth(depth, pts)
+        with np.errstate(invalid="ignore"):
+            hit = np.isfinite(vals) & (vals < z[i] - tolerance_m)  # (positions, band)
+        high = hit.any(1)
+        mid = reach
+        if not high[mid]:
+            near = [j for j in (mid - 1, mid + 1, mid - 2, mid + 2) if high[j]]
+            if not near:
+                continue
+            mid = near[0]
+        a = mid
+        while a > 0 and high[a - 1]:
+            a -= 1
+        b = mid
+        while b < len(high) - 1 and high[b + 1]:
+            b += 1
+        if a == 0 or b == len(high) - 1:
+            continue  # the run reaches the end of the line: wider than the stroke
+        # the run's extent along the closing direction in metres, each point at its own depth
+        # (perspective: a tall object's top and the side walls seen beside it project at other scales)
+        sel = hit[a:b + 1]
+        p = pts[a:b + 1][sel]
+        zz = vals[a:b + 1][sel]
+        P = np.stack([(p[:, 0] - intr.cx) / intr.fx * zz, (p[:, 1] - intr.cy) / intr.fy * zz], -1)
+        along = P @ close3[i, :2]
+        lo, hi = float(along.min()), float(along.max())
+        if hi - lo + 2 * fit_margin_m > stroke_m:
+            continue
+        C = np.array([(r[i, 0] - intr.cx) / intr.fx * z[i], (r[i, 1] - intr.cy) / intr.fy * z[i]])
+        C = C + ((lo + hi) / 2 - float(C @ close3[i, :2])) * close3[i, :2]
+        r[i, 0] = C[0] / z[i] * intr.fx + intr.cx
+        r[i, 1] = C[1] / z[i] * intr.fy + intr.cy
+        r[i, 2] = stroke_m / mpp[i] * (1 - 1e-9)
+        moved[i] = True
+    return r, moved
+    mpp = metres_per_pixel(r[:, 4], z, intr)
+    mpp_across = metres_per_pixel(r[:, 4] + 90.0, z, intr)
+    wide = np.isfinite(mpp) & (mpp > 0) & (r[:, 2] * mpp > stroke_m)
+    t = np.radians(r[:, 4])
+    d = np.stack([np.cos(t), -np.sin(t)], -1)
+    n = np.stack([-np.sin(t), -np.cos(t)], -1)
+    for i in np.flatnonzero(wide):
+        reach = int(np.ceil((stroke_m / 2 + finger_thickness_m) / mpp[i]))
+        offs = np.arange(-reach, reach + 1, dtype=np.float64)
+        band = np.linspace(-0.5, 0.5, max(int(np.ceil(finger_width_m / mpp_across[i])) + 1, 2)) * finger_width_m / mpp_across[i]
+        pts = r[i, :2] + offs[:, None, None] * d[i] + band[None, :, None] * n[i]
+        vals = sample_depth(depth, pts)
+        with np.errstate(invalid="ignore"):
+            top = np.where(np.isfinite(vals).any(1), np.nanmin(np.where(np.isfinite(vals), vals, np.inf), 1), np.nan)
+            high = np.isfinite(top) & (top < z[i] - tolerance_m)
+        mid = reach
+        if not high[mid]:
+            near = [j for j in (mid - 1, mid + 1, mid - 2, mid + 2) if high[j]]
+            if not near:
+                continue
+            mid = near[0]
+        a = mid
+        while a > 0 and high[a - 1]:
+            a -= 1
+        b = mid
+        while b < len(high) - 1 and high[b + 1]:
+            b += 1
+        if a == 0 or b == len(high) - 1:
+            continue  # the run reaches the end of the line: wider than the stroke
+        if (b - a + 1) * mpp[i] + 2 * fit_margin_m > stroke_m:
+            continue
+        c = (offs[a] + offs[b]) / 2
+        r[i, :2] = r[i, :2] + c * d[i]
+        r[i, 2] = stroke_m / mpp[i] * (1 - 1e-9)
+        moved[i] = True
+    return r, moved

@@ -49,6 +49,9 @@ class PipelineConfig:
         palm_along_m, palm_across_m: the palm's footprint along / across the closing direction.
             Defaults: the simulated gripper's (``GripperConfig``: 45 mm fingers, a 13 x 4 cm palm,
             the labels' 5 mm palm margin).
+        centre_too_wide: a rectangle wider than the stroke is moved along its closing line to the
+            middle of what it straddles, with the stroke as its opening, when that fits
+            (:func:`~stackgrasp.pipeline.collision.centre_in_stroke`); else it stays as predicted.
         opening_margin_m: added to the rectangle's opening (the simulated labels' ``w`` already
             holds a 2 cm margin, so 0 by default).
         grasp_depth_m: ``centre`` / ``top``: how far below the surface the TCP goes.
@@ -88,6 +91,7 @@ class PipelineConfig:
     palm_across_m: float = 0.04
     sweep_check: bool = True
     opening_margin_m: float = 0.0
+    centre_too_wide: bool = True
     grasp_depth_m: float = 0.02
     surface_clearance_m: float = 0.005
     depth_window_px: int = 2

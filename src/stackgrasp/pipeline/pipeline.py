@@ -58,7 +58,7 @@ from stackgrasp.errors import StackgraspError
 from stackgrasp.models.detection.inference import predict_objects
 from stackgrasp.models.detection.yolo import YOLOv3
 from stackgrasp.models.grasp.detector import GraspDetector
-from stackgrasp.pipeline.collision import collision_order, palm_clearance, sweep_clearance, zone_clearance
+from stackgrasp.pipeline.collision import centre_in_stroke, collision_order, palm_clearance, sweep_clearance, zone_clearance
 from stackgrasp.pipeline.config import PipelineConfig
 from stackgrasp.pipeline.depth import grasp_depths, points_in_rbox
 from stackgrasp.pipeline.frames import Pinhole, check_rigid, grasp_poses, metres_per_pixel
@@ -293,6 +293,10 @@ class GraspPipeline:
         counts = {"no_depth": int((~ok).sum())}
         r, s, z = r[ok], s[ok], est.z[ok]
         rules = [n for n, k in zip(est.rule, ok) if k]
+        if cfg.centre_too_wide:
+            r, moved = centre_in_stroke(depth, r, z, intr, cfg.stroke_m - cfg.opening_margin_m, cfg.finger_width_m,
+                                        cfg.finger_thickness_m, cfg.collision_tolerance_m)
+            counts["centred"] = int(moved.sum())
         needed = r[:, 2] * metres_per_pixel(r[:, 4], z, intr) + cfg.opening_margin_m
         opening = np.minimum(needed, cfg.stroke_m)
         clearance = zone_clearance(depth, r, z, opening, intr, cfg.finger_width_m, cfg.finger_thickness_m, cfg.zone_width)
