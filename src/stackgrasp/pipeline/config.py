@@ -36,7 +36,9 @@ class PipelineConfig:
         finger_width_m, finger_thickness_m: finger pad size across / along the closing direction.
         zone_width: landing-zone width from the ``gripper`` (``finger_width_m``) or the ``rect``'s ``h``.
         collision_tolerance_m: a zone point higher than the fingertips (or a palm-footprint point
-            higher than the palm) by more than this is a collision.
+            higher than the palm) by more than this is a collision. 0.5 mm: only rounding is
+            forgiven (in bench sim, grasps executed with a clearance between -3 and 0 mm touched
+            a neighbour 9 times in 10; with a 3 mm tolerance they counted as clear).
         finger_length_m: fingertips to the palm's underside (``None``: no palm check, no bite cap).
         min_bite_m, min_clearance_m: the thin-object rule of :mod:`~stackgrasp.pipeline.depth`: the TCP
             goes at least ``min_bite_m`` below the object's top but stays ``min_clearance_m`` above
@@ -82,7 +84,7 @@ class PipelineConfig:
     finger_width_m: float = 0.022
     finger_thickness_m: float = 0.008
     zone_width: str = "gripper"
-    collision_tolerance_m: float = 0.003
+    collision_tolerance_m: float = 0.0005
     finger_length_m: float | None = 0.045
     palm_margin_m: float = 0.005
     min_bite_m: float | None = 0.008
