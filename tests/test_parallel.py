@@ -50,9 +50,9 @@ def test_without_ray_the_extra_is_named(monkeypatch):
 @pytest.fixture
 def ray_local():
     ray = pytest.importorskip("ray")
-    import ray.cloudpickle
+    cloudpickle = pytest.importorskip("ray.cloudpickle")
 
-    yield ray.cloudpickle
+    yield cloudpickle
     if ray.is_initialized():
         ray.shutdown()
 
