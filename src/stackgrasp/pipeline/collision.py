@@ -283,39 +283,3 @@ def centre_in_stroke(
         r[i, 2] = stroke_m / mpp[i] * (1 - 1e-9)
         moved[i] = True
     return r, moved
-    mpp = metres_per_pixel(r[:, 4], z, intr)
-    mpp_across = metres_per_pixel(r[:, 4] + 90.0, z, intr)
-    wide = np.isfinite(mpp) & (mpp > 0) & (r[:, 2] * mpp > stroke_m)
-    t = np.radians(r[:, 4])
-    d = np.stack([np.cos(t), -np.sin(t)], -1)
-    n = np.stack([-np.sin(t), -np.cos(t)], -1)
-    for i in np.flatnonzero(wide):
-        reach = int(np.ceil((stroke_m / 2 + finger_thickness_m) / mpp[i]))
-        offs = np.arange(-reach, reach + 1, dtype=np.float64)
-        band = np.linspace(-0.5, 0.5, max(int(np.ceil(finger_width_m / mpp_across[i])) + 1, 2)) * finger_width_m / mpp_across[i]
-        pts = r[i, :2] + offs[:, None, None] * d[i] + band[None, :, None] * n[i]
-        vals = sample_depth(depth, pts)
-        with np.errstate(invalid="ignore"):
-            top = np.where(np.isfinite(vals).any(1), np.nanmin(np.where(np.isfinite(vals), vals, np.inf), 1), np.nan)
-            high = np.isfinite(top) & (top < z[i] - tolerance_m)
-        mid = reach
-        if not high[mid]:
-            near = [j for j in (mid - 1, mid + 1, mid - 2, mid + 2) if high[j]]
-            if not near:
-                continue
-            mid = near[0]
-        a = mid
-        while a > 0 and high[a - 1]:
-            a -= 1
-        b = mid
-        while b < len(high) - 1 and high[b + 1]:
-            b += 1
-        if a == 0 or b == len(high) - 1:
-            continue  # the run reaches the end of the line: wider than the stroke
-        if (b - a + 1) * mpp[i] + 2 * fit_margin_m > stroke_m:
-            continue
-        c = (offs[a] + offs[b]) / 2
-        r[i, :2] = r[i, :2] + c * d[i]
-        r[i, 2] = stroke_m / mpp[i] * (1 - 1e-9)
-        moved[i] = True
-    return r, moved
