@@ -71,17 +71,17 @@ def load_cornell_input(sample: CornellSample, channels: str, depth_in_blue: bool
     if sample.image is None:
         raise FormatError(sample.cpos, f"no image pcdNNNNr.png found for {sample.id}")
     png = read_cornell_image(sample.image)
-    rgb = png.astype(np.float32) / 255.0
     if channels == "rgb":
         if depth_in_blue:
             raise StackgraspError("channels=rgb but depth_in_blue=true: these images have no blue channel")
-        return png if as_uint8 else rgb
+        return png if as_uint8 else png.astype(np.float32) / 255.0
     if channels not in ("rgd", "rgbd"):
         raise StackgraspError(f"channels must be rgb, rgd or rgbd, got {channels!r}")
     if depth_in_blue:
         if channels == "rgbd":
             raise StackgraspError("channels=rgbd needs depth tiffs; these images hold depth in the blue channel (use rgd)")
-        return png if as_uint8 else rgb
+        return png if as_uint8 else png.astype(np.float32) / 255.0
+    rgb = png.astype(np.float32) / 255.0
     if sample.depth is None:
         raise FormatError(
             sample.image,
