@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from stackgrasp.errors import StackgraspError
+from stackgrasp.errors import FormatError, StackgraspError
+from stackgrasp.utils.io import read_json
 from stackgrasp.utils.parallel import run_jobs
 
 JOBS = list(range(1, 9))
@@ -36,6 +37,18 @@ def test_bad_settings_are_one_line_errors(kw, match):
 def test_a_failing_job_raises_its_own_error(workers):
     with pytest.raises(ValueError):
         list(run_jobs(math.factorial, [3, -1, 4], workers))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_format_error_in_a_worker_reaches_the_caller_whole(workers, tmp_path):
+    """A FormatError carries its own arguments through the pickling of a spawn pool: before, it
+    could not be rebuilt in the parent and the pool hung."""
+    good, bad = tmp_path / "good.json", tmp_path / "bad.json"
+    good.write_text('{"a": 1}')
+    bad.write_text('{"a": 1,\n "b": }')
+    with pytest.raises(FormatError) as err:
+        list(run_jobs(read_json, [good, bad, good], workers))
+    assert err.value.path == str(bad) and err.value.line == 2 and "not JSON" in str(err.value)
 
 
 def test_without_ray_the_extra_is_named(monkeypatch):

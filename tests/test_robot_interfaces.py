@@ -7,6 +7,7 @@ backend exactly when it is inside every limit, and then unchanged.
 from __future__ import annotations
 
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -61,6 +62,8 @@ def test_interfaces_are_abstract_and_small():
     assert isinstance(RecordingArm(), Arm)
     assert issubclass(RobotError, StackgraspError) and issubclass(RobotError, RuntimeError)
     assert issubclass(LimitError, RobotError)
+    back = pickle.loads(pickle.dumps(LimitError("speed", "0.9 m/s > 0.5 m/s")))  # a refusal in a worker process
+    assert isinstance(back, LimitError) and back.limit == "speed" and str(back) == "refused move (speed limit): 0.9 m/s > 0.5 m/s"
     frame = CameraFrame(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), d415_intrinsics(4))
     with pytest.raises(AttributeError):
         frame.rgb = None  # type: ignore[misc]  # frozen

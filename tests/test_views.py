@@ -147,3 +147,22 @@ def test_uint8_storage_is_the_float_input_exactly(views_set):
     assert b.dtype == np.uint8 and np.array_equal(b.astype(np.float32) / 255.0, a)
     data = CornellGraspDataset([s], channels="rgd", depth_in_blue=True, input_size=64)
     assert np.array_equal(data.images[0], a) and np.array_equal(data.images[0:1][0], a)
+
+
+def test_a_broken_scene_record_is_a_one_line_error_naming_it(views_set, tmp_path):
+    import shutil
+
+    from stackgrasp.errors import FormatError
+
+    ds, _ = views_set
+    bad = tmp_path / "sim"
+    shutil.copytree(ds, bad)
+    scenes = sorted((bad / "scenes").glob("*.json"))
+    rec = json.loads(scenes[1].read_text())
+    del rec["camera"]
+    scenes[1].write_text(json.dumps(rec))
+    with pytest.raises(FormatError, match=r"00001\.json: not a scene record with grasp labels: KeyError \(field 'camera'\)"):
+        render_pretraining_views(bad, tmp_path / "out", VIEWS, seed=5, progress=False)
+    scenes[1].write_text('{"index": 1,\n "objects": [')
+    with pytest.raises(FormatError, match=r"00001\.json:2: not JSON"):
+        render_pretraining_views(bad, tmp_path / "out", VIEWS, seed=5, progress=False)

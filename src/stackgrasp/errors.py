@@ -23,6 +23,9 @@ class FormatError(StackgraspError, ValueError):
         where = self.path if line is None else f"{self.path}:{line}"
         super().__init__(f"{where}: {message}")
 
+    def __reduce__(self):  # its own arguments: an error raised in a worker process unpickles in the parent
+        return type(self), (self.path, self.reason, self.line)
+
 
 class MissingFileError(StackgraspError, FileNotFoundError):
     """A file the user pointed to (weights, data) does not exist."""

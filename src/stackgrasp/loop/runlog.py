@@ -25,7 +25,7 @@ import numpy as np
 from stackgrasp.data.formats import write_depth_png
 from stackgrasp.errors import FormatError, MissingFileError, StackgraspError
 from stackgrasp.loop.records import AttemptRecord, summarize
-from stackgrasp.utils.io import write_json_atomic
+from stackgrasp.utils.io import read_json, write_json_atomic
 from stackgrasp.visualize import save_rgb
 
 __all__ = ["RunLog", "read_attempts", "read_run_config", "rescore_run"]
@@ -92,13 +92,7 @@ def read_attempts(run_dir: str | PathLike[str]) -> list[AttemptRecord]:
 
 
 def read_run_config(run_dir: str | PathLike[str]) -> dict[str, Any]:
-    path = Path(run_dir) / CONFIG
-    if not path.is_file():
-        raise MissingFileError(f"{path}: not found (a loop run folder holds config.json)")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise FormatError(path, f"not JSON ({err})") from None
+    return read_json(Path(run_dir) / CONFIG, "the config.json of a loop run folder")
 
 
 def rescore_run(run_dir: str | PathLike[str]) -> dict[str, Any]:

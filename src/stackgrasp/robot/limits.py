@@ -51,7 +51,11 @@ class LimitError(RobotError):
 
     def __init__(self, limit: str, message: str) -> None:
         self.limit = limit
+        self.reason = message
         super().__init__(f"refused move ({limit} limit): {message}")
+
+    def __reduce__(self):  # its own arguments: a refusal in a worker process unpickles in the parent
+        return type(self), (self.limit, self.reason)
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,6 @@ frame bit for bit (the depth normalisation is the same function).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -60,7 +59,7 @@ def export_cornell(
     from stackgrasp.data.crop import crop_object
     from stackgrasp.data.formats import read_cornell_depth, read_cornell_image, read_depth_png, write_cornell_rects
     from stackgrasp.data.transforms import transform_grasps
-    from stackgrasp.utils.io import write_bytes_atomic, write_json_atomic
+    from stackgrasp.utils.io import read_json, write_bytes_atomic, write_json_atomic
 
     root = Path(dataset_dir)
     scenes = sorted((root / "scenes").glob("*.json"))
@@ -74,7 +73,7 @@ def export_cornell(
     n = 0
     any_grasps = False
     for path in scenes:
-        rec = json.loads(path.read_text())
+        rec = read_json(path, "a scene record of `data simulate`")
         objects = [o for o in rec["objects"] if o.get("top_layer") and "grasps" in o]
         any_grasps |= any("grasps" in o for o in rec["objects"])
         if not objects:

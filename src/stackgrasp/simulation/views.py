@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from stackgrasp.errors import MissingFileError, StackgraspError
+from stackgrasp.errors import FormatError, MissingFileError, StackgraspError
 
 __all__ = ["ViewConfig", "render_pretraining_views", "lift_rects", "encode_depth_blue"]
 
@@ -213,7 +213,21 @@ def _grasp_planes(rec: dict, obj: dict, depth: np.ndarray, mask: np.ndarray, rec
 
 
 def _render_scene(job: _SceneJob) -> dict[str, Any]:
-    """Render and write every view of one scene; returns its ``done`` record."""
+    """Render and write every view of one scene; returns its ``done`` record.
+
+    Raises:
+        FormatError: the scene record is not JSON, or lacks a field (or has one of another type)."""
+    from stackgrasp.utils.io import read_json
+
+    rec = read_json(job.scene_path, "a scene record of `data simulate --grasps`")
+    try:
+        return _render_record(job, rec)
+    except (KeyError, TypeError, IndexError) as err:
+        what = f"field {err}" if isinstance(err, KeyError) else str(err)
+        raise FormatError(job.scene_path, f"not a scene record with grasp labels: {type(err).__name__} ({what})") from None
+
+
+def _render_record(job: _SceneJob, rec: dict[str, Any]) -> dict[str, Any]:
     import cv2
 
     from stackgrasp.data.formats import read_depth_png, write_cornell_rects
@@ -226,7 +240,6 @@ def _render_scene(job: _SceneJob) -> dict[str, Any]:
     pb = import_pybullet()
     cfg = job.config
     root, out = Path(job.dataset_dir), Path(job.out_dir)
-    rec = json.loads(Path(job.scene_path).read_text())
     index = int(rec["index"])
     objects = [o for o in rec["objects"] if o.get("top_layer") and any(g["success"] for g in o.get("grasps", []))]
     samples: dict[str, Any] = {}
@@ -345,7 +358,7 @@ def render_pretraining_views(
     """
     from tqdm import tqdm
 
-    from stackgrasp.utils.io import write_json_atomic, write_text_atomic
+    from stackgrasp.utils.io import read_json, write_json_atomic, write_text_atomic
     from stackgrasp.utils.parallel import run_jobs
 
     cfg = config or ViewConfig()
@@ -358,14 +371,14 @@ def render_pretraining_views(
         if scenes < 1:
             raise StackgraspError(f"scenes must be >= 1, got {scenes}")
         paths = paths[:scenes]
-    first = json.loads(paths[0].read_text())
-    if "grasp_config" not in first:
+    first = read_json(paths[0], "a scene record of `data simulate --grasps`")
+    if not isinstance(first, dict) or "grasp_config" not in first:
         raise StackgraspError(f"{root}: the dataset has no grasp labels (make it with `data simulate --grasps`)")
     settings = {"format": VIEWS_FORMAT, "dataset": str(root.resolve()), "seed": int(seed), "config": json.loads(json.dumps(asdict(cfg)))}
     out.mkdir(parents=True, exist_ok=True)
     marker = out / "views.json"
     if marker.is_file():
-        old = json.loads(marker.read_text())
+        old = read_json(marker, "the settings of a views folder")
         if {k: old.get(k) for k in ("format", "seed", "config")} != {k: settings[k] for k in ("format", "seed", "config")}:
             raise StackgraspError(f"{out}: made with other settings ({marker}); use a new --out folder")
     else:
@@ -380,7 +393,7 @@ def render_pretraining_views(
         bar.close()
     index: dict[str, Any] = {}
     for p in paths:
-        index.update(json.loads((out / "done" / f"{p.stem}.json").read_text())["samples"])
+        index.update(read_json(out / "done" / f"{p.stem}.json", "a scene's done record")["samples"])
     write_json_atomic(out / "index.json", index, indent=1)
     write_text_atomic(out / "objects.txt", "".join(f"{sid} {v['object']}\n" for sid, v in sorted(index.items())))
     return len(index)

@@ -11,6 +11,8 @@ from os import PathLike
 from pathlib import Path
 from typing import IO, Any
 
+from stackgrasp.errors import FormatError, MissingFileError
+
 
 @contextmanager
 def atomic_open(path: str | PathLike[str], mode: str = "w", **kwargs: Any) -> Iterator[IO]:
@@ -73,3 +75,18 @@ def file_sha256(path: str | PathLike[str], length: int = 16) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()[:length]
+
+
+def read_json(path: str | PathLike[str], what: str = "a JSON file") -> Any:
+    """The parsed contents of ``path``; a missing file raises :class:`MissingFileError`, text that is
+    not JSON a :class:`FormatError` naming the file, its line and ``what`` was expected there."""
+    p = Path(path)
+    if not p.is_file():
+        raise MissingFileError(f"{p}: not found ({what})")
+    try:
+        return json.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise FormatError(p, f"not text ({what} expected): {err}") from None
+    except json.JSONDecodeError as err:
+        raise FormatError(p, f"not JSON ({what} expected): {err.msg} at column {err.colno}", line=err.lineno) from None
+
