@@ -110,3 +110,21 @@ def test_data_simulate_on_ray_writes_the_same_files(ray_local, tmp_path):
                      workers=2, executor="ray")
     a, b = _digest(tmp_path / "local"), _digest(tmp_path / "ray")
     assert a == b and len(a) >= 3 * 4
+
+
+class _Unrebuildable(ValueError):
+    """An exception whose __init__ takes other arguments than its args (the pattern that hung the pool)."""
+
+    def __init__(self, path: str, reason: str):
+        super().__init__(f"{path}: {reason}")
+
+
+def _raise_unrebuildable(job: int) -> int:
+    if job == 2:
+        raise _Unrebuildable("job-2", "went wrong")
+    return job
+
+
+def test_an_error_that_cannot_be_rebuilt_still_reaches_the_caller():
+    with pytest.raises(StackgraspError, match="_Unrebuildable in a worker process: job-2: went wrong"):
+        list(run_jobs(_raise_unrebuildable, [1, 2, 3], 2))

@@ -18,6 +18,8 @@ Executors:
 
 from __future__ import annotations
 
+import functools
+import pickle
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
@@ -51,7 +53,7 @@ def run_jobs(fn: Callable[[J], R], jobs: Sequence[J], workers: int = 1, executor
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(processes=min(workers, len(jobs))) as pool:
-            yield from pool.imap_unordered(fn, jobs, chunksize=1)
+            yield from pool.imap_unordered(functools.partial(_in_worker, fn), jobs, chunksize=1)
 
 
 def _ray(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int, address: str | None) -> Iterator[Any]:
@@ -93,3 +95,17 @@ def _ray(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int, address: s
 
 def _apply(fn: Callable[[Any], Any], job: Any) -> Any:
     return fn(job)
+
+
+def _in_worker(fn: Callable[[Any], Any], job: Any) -> Any:
+    """``fn(job)`` in a pool process. An error that would not rebuild in the parent (an exception
+    class whose ``__init__`` takes other arguments than its ``args``: the pool's result thread dies
+    on it and the pool hangs) is sent as a :class:`StackgraspError` with its type and message."""
+    try:
+        return fn(job)
+    except Exception as err:
+        try:
+            pickle.loads(pickle.dumps(err))
+        except Exception:
+            raise StackgraspError(f"{type(err).__name__} in a worker process: {err}") from None
+        raise
