@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import click
 
-from stackgrasp.utils.io import write_text_atomic
-
 
 @click.group("train")
 def train_group() -> None:
@@ -33,9 +31,7 @@ def train_grasp(config_path: str | None, out_dir: str, pretrained: str | None, r
     """
     from pathlib import Path
 
-    from stackgrasp.utils.config import dump_yaml, load_config
-    from stackgrasp.engine.grasp import GraspTrainConfig, GraspTrainTask
-    from stackgrasp.engine.trainer import Trainer
+    from stackgrasp.engine.grasp import train_grasp_run
 
     extra = list(overrides) + ([f"pretrained={pretrained}"] if pretrained else [])
     if folds is not None:
@@ -51,11 +47,7 @@ def train_grasp(config_path: str | None, out_dir: str, pretrained: str | None, r
         return
     if only_folds:
         raise click.UsageError("--fold needs --folds")
-    cfg = load_config(GraspTrainConfig, config_path, extra)
-    task = GraspTrainTask(cfg)
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    write_text_atomic(Path(out_dir) / "config.yaml", dump_yaml(cfg))
-    result = Trainer(task, cfg.train, out_dir, resume=resume, quiet=quiet).run()
+    cfg, result = train_grasp_run(config_path, extra, out_dir, resume, quiet)
     if cfg.train.val_every == 0:
         click.echo(f"trained without validation (train.val_every=0); weights: {Path(out_dir) / 'last.pt'}")
     else:

@@ -53,10 +53,7 @@ def train_folds(
     ``overrides`` may not set ``data.folds`` / ``data.fold`` (this function does) nor
     ``data.inner_val`` (a cross-validation scores the test parts).
     """
-    from stackgrasp.engine.grasp import GraspTrainConfig, GraspTrainTask
-    from stackgrasp.engine.trainer import Trainer
-    from stackgrasp.utils.config import dump_yaml, load_config
-    from stackgrasp.utils.io import write_text_atomic
+    from stackgrasp.engine.grasp import train_grasp_run
 
     if folds < 2:
         raise StackgraspError(f"--folds must be >= 2, got {folds}")
@@ -70,14 +67,13 @@ def train_folds(
         raise StackgraspError(f"fold {bad[0]} is not in 0..{folds - 1}")
     results = []
     for k in ks:
-        cfg = load_config(GraspTrainConfig, config_path, [*overrides, *fold_overrides(folds, k)])
-        task = GraspTrainTask(cfg)
         out = fold_dir(out_dir, k)
-        out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out / "config.yaml", dump_yaml(cfg))
-        if not quiet:
-            print(f"fold {k + 1}/{folds}: {len(task.train_samples)} training, {len(task.val_samples)} test images -> {out}", flush=True)
-        results.append(Trainer(task, cfg.train, out, resume=resume, quiet=quiet).run())
+
+        def announce(task, k=k, out=out):
+            if not quiet:
+                print(f"fold {k + 1}/{folds}: {len(task.train_samples)} training, {len(task.val_samples)} test images -> {out}", flush=True)
+
+        results.append(train_grasp_run(config_path, [*overrides, *fold_overrides(folds, k)], out, resume, quiet, announce)[1])
     return results
 
 

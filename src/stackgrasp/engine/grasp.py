@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from os import PathLike
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -134,3 +137,30 @@ class GraspTrainTask:
 
     def describe(self) -> dict[str, Any]:
         return asdict(self.cfg)
+
+
+def train_grasp_run(
+    config_path: str | PathLike[str] | None,
+    overrides: Sequence[str],
+    out_dir: str | PathLike[str],
+    resume: bool = True,
+    quiet: bool = False,
+    on_start: Callable[[GraspTrainTask], None] | None = None,
+) -> tuple[GraspTrainConfig, dict[str, Any]]:
+    """One stage-2 training run: the config (``config_path`` plus ``key=value`` ``overrides``) is
+    written to ``out_dir/config.yaml``, then trained (resuming ``out_dir/last.pt`` when ``resume``);
+    ``on_start`` sees the task (its splits) before the first epoch. Returns the config and the
+    trainer's result."""
+    from stackgrasp.engine.trainer import Trainer
+    from stackgrasp.utils.config import dump_yaml, load_config
+    from stackgrasp.utils.io import write_text_atomic
+
+    cfg = load_config(GraspTrainConfig, config_path, list(overrides))
+    task = GraspTrainTask(cfg)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "config.yaml", dump_yaml(cfg))
+    if on_start is not None:
+        on_start(task)
+    return cfg, Trainer(task, cfg.train, out, resume=resume, quiet=quiet).run()
+
