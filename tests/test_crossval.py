@@ -84,6 +84,11 @@ def test_folds_train_score_and_summarise(tiny_cornell, tmp_path):
     assert not part.complete and "PARTIAL" in format_folds(part)
     res = CliRunner().invoke(cli_main, ["eval", "grasp-model", "--folds", str(out)])
     assert res.exit_code == 2 and "2 of 3 folds" in res.output
+    # a fold whose last.pt is not a checkpoint (a copy cut short): one line naming it, exit code 2
+    (out / "fold-1" / "last.pt").write_bytes(b"not a checkpoint")
+    res = CliRunner().invoke(cli_main, ["eval", "grasp-model", "--folds", str(out), "--partial"])
+    assert res.exit_code == 2 and f"{out / 'fold-1' / 'last.pt'}: not a readable checkpoint" in res.output
+    assert len(res.output.strip().splitlines()) == 1
 
 
 def test_fold_settings_are_the_drivers(tiny_cornell, tmp_path):

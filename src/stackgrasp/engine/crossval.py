@@ -145,11 +145,9 @@ def evaluate_folds(
         StackgraspError: a fold unfinished or missing (without ``allow_partial``), test parts
             that overlap, or runs of different fold counts.
     """
-    import torch
-
     from stackgrasp.data.formats import find_cornell_samples
-    from stackgrasp.models.checkpoint import training_weights
-    from stackgrasp.models.grasp.detector import load_grasp_model
+    from stackgrasp.models.checkpoint import read_checkpoint, training_weights
+    from stackgrasp.models.grasp.detector import CHECKPOINT_KIND, load_grasp_model
     from stackgrasp.models.grasp.evaluation import evaluate_grasp_model
 
     root = Path(run_dir)
@@ -160,7 +158,7 @@ def evaluate_folds(
     seen: dict[str, int] = {}
     n_folds = None
     for path in paths:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = read_checkpoint(path, CHECKPOINT_KIND, "grasp detector training")
         state = ckpt.get("train_state") or {}
         data = (ckpt.get("task_config") or {}).get("data") or {}
         k, folds = int(data.get("fold", -1)), int(data.get("folds", 0))

@@ -31,7 +31,9 @@ def read_checkpoint(path: str | PathLike[str], kind: str, what: str, map_locatio
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means "not a checkpoint"
-        raise StackgraspError(f"{path}: not a readable checkpoint ({err})") from err
+        first = (str(err).strip().splitlines() or [""])[0]
+        first = first if len(first) <= 100 else first[:97] + "..."
+        raise StackgraspError(f"{path}: not a readable checkpoint ({type(err).__name__}: {first})") from err
     found = ckpt.get("kind") if isinstance(ckpt, dict) else None
     if found != kind:
         raise StackgraspError(f"{path}: not a stackgrasp {what} checkpoint (kind={found!r})")
