@@ -356,6 +356,23 @@ def test_object_wise_split(tmp_path):
     assert len(val) == 10 and not {s.id for s in train} & {s.id for s in val}
 
 
+@pytest.mark.parametrize("field, value, match", [
+    ("split", "objects", "data.split must be"),
+    ("val_fraction", 1.0, r"data.val_fraction must be in \(0, 1\)"),
+    ("inner_val", 1.5, r"data.inner_val must be in \[0, 1\)"),
+    ("inner_val", -0.1, "data.inner_val"),
+    ("epoch_fraction", 0.0, r"data.epoch_fraction must be in \(0, 1\]"),
+    ("folds", 1, "data.folds must be >= 2"),
+    ("folds", -3, "data.folds must be >= 2"),
+])
+def test_data_config_names_the_field_out_of_range(field, value, match):
+    assert CornellDataConfig().validate() == CornellDataConfig()
+    with pytest.raises(StackgraspError, match=match):
+        CornellDataConfig(**{field: value}).validate()
+    with pytest.raises(StackgraspError, match="data.folds"):
+        CornellDataConfig(folds=5, fold=5).validate()
+
+
 def test_read_object_map_errors_name_file_and_line(tmp_path):
     bad = tmp_path / "objs.txt"
     bad.write_text("pcd0100 3\n\n# comment\npcd0101 3 extra\n")

@@ -60,6 +60,22 @@ class CornellDataConfig:
     objects_file: str | None = None  # object-wise split: lines "pcdNNNN object_id"
     augment: GraspAugmentConfig = field(default_factory=GraspAugmentConfig)
 
+    def validate(self) -> CornellDataConfig:
+        """Raise a one-line :class:`StackgraspError` naming the ``data.`` field that is out of range."""
+        if self.split not in ("image", "object", "all"):
+            raise StackgraspError(f"data.split must be 'image', 'object' or 'all', got {self.split!r}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise StackgraspError(f"data.val_fraction must be in (0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.inner_val < 1.0:
+            raise StackgraspError(f"data.inner_val must be in [0, 1) (0: off), got {self.inner_val}")
+        if not 0.0 < self.epoch_fraction <= 1.0:
+            raise StackgraspError(f"data.epoch_fraction must be in (0, 1], got {self.epoch_fraction}")
+        if self.folds and not (self.folds >= 2 and 0 <= self.fold < self.folds):
+            raise StackgraspError(f"data.folds must be >= 2 (0: off) with 0 <= data.fold < data.folds, got folds={self.folds}, fold={self.fold}")
+        if self.folds < 0:
+            raise StackgraspError(f"data.folds must be >= 2 (0: off), got {self.folds}")
+        return self
+
 
 def load_cornell_input(sample: CornellSample, channels: str, depth_in_blue: bool, as_uint8: bool = False) -> np.ndarray:
     """``(H, W, C)`` float32 in ``[0, 1]`` with the configured channels.
