@@ -130,6 +130,19 @@ def test_folder_of_other_settings_is_refused(tmp_path):
         run_sim_benchmark(SimBenchConfig(sizes=(2,), trials=1, seed=6, perception="oracle"), tmp_path, progress=False, trial_fn=fake_trial)
 
 
+def test_a_folder_simulated_with_another_object_catalogue_is_refused(tmp_path, monkeypatch):
+    import dataclasses
+
+    from stackgrasp.simulation import objects
+
+    run_sim_benchmark(CFG, tmp_path, progress=False, trial_fn=fake_trial)
+    assert json.loads((tmp_path / "bench.json").read_text())["catalogue"] == objects.catalogue_digest()
+    heavier = tuple(dataclasses.replace(s, mass=2 * s.mass) if s.name == "sticks_wooden" else s for s in objects.CATALOGUE)
+    monkeypatch.setattr(objects, "CATALOGUE", heavier)  # one object's mass: other physics, other piles
+    with pytest.raises(StackgraspError, match=r"other settings \(catalogue\)"):
+        run_sim_benchmark(CFG, tmp_path, progress=False, trial_fn=fake_trial)
+
+
 def test_config_validation():
     for kw, what in (({"trials": 0}, "--trials"), ({"perception": "magic"}, "--perception"), ({"collision_aware": "maybe"}, "--collision-aware"),
                      ({"seed": -1}, "--seed"), ({"sizes": (2, 40)}, "--objects"), ({"grasp_weights": "/nonexistent/g.pt"}, "grasp weights"),

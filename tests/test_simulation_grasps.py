@@ -154,3 +154,23 @@ def test_outcome_empty_means_the_jaws_met_on_nothing(pencil_world):
     # closing across the pencil 6 cm off its centre: the jaws stop on it, it may or may not come up
     res = gripper.try_grasp(world, obj.body, np.array([x + 0.06, y, 0.0015]), math.pi / 2, 0.03)
     assert res.outcome in ("success", "slipped")
+
+
+def test_a_light_stick_is_held_between_the_pads_wherever_it_is_grasped_across():
+    """The 235 mm wooden stick lying flat, grasped across at 11 places along it, TCP 2 mm above the
+    table: lifted every time with the fingers stopped on it (wider than the cell's 2 mm holding
+    threshold). At 8 g the contact solver squeezed it out in 6 of 11 (the fingers met at ~0 mm)."""
+    spec = get_spec("sticks_wooden")
+    held = []
+    with PileWorld() as world:
+        obj = world.place_flat(spec, nominal_appearance(spec), (0.0, 0.0), 0.0)  # long axis along world x
+        world.settle(1.0)
+        gripper = SimGripper(world.client)
+        state = pb.saveState(physicsClientId=world.client)
+        lo, hi = pb.getAABB(obj.body, physicsClientId=world.client)
+        cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
+        for along in np.linspace(-0.1, 0.1, 11):
+            pb.restoreState(state, physicsClientId=world.client)
+            out = gripper.try_grasp(world, obj.body, np.array([cx + along, cy, 0.002]), math.pi / 2, 0.04)
+            held.append(out.success and out.final_width > 0.004)
+    assert all(held), f"held at {sum(held)} of 11 places: {''.join('o' if h else '.' for h in held)}"

@@ -178,7 +178,8 @@ class SimBenchConfig:
 
     def identity(self) -> dict[str, Any]:
         """What a trial's result depends on (compared on resume): all but sizes, trials, paths and notes,
-        plus the cell's motion settings and whether settled objects leave the physics world."""
+        plus the cell's motion settings, whether settled objects leave the physics world, and the
+        object catalogue's physics (:func:`~stackgrasp.simulation.objects.catalogue_digest`)."""
         from stackgrasp.robot.sim import SimCellConfig
 
         d = asdict(self)
@@ -186,8 +187,11 @@ class SimBenchConfig:
             d.pop(k)
         if d["backend"] == "torch":  # folders made before the backend existed were torch runs: they stay resumable
             d.pop("backend")
+        from stackgrasp.simulation.objects import catalogue_digest
+
         cell = SimCellConfig()
         d["cell"] = {"motion": asdict(cell.motion), "remove_settled": cell.remove_settled, "kinematic_transfers": cell.kinematic_transfers}
+        d["catalogue"] = catalogue_digest()
         return d
 
     def to_json(self) -> dict[str, Any]:

@@ -36,6 +36,7 @@ __all__ = [
     "ObjectSpec",
     "Part",
     "build_object",
+    "catalogue_digest",
     "get_spec",
     "instances_of",
     "sample_appearance",
@@ -644,7 +645,11 @@ def _build_catalogue() -> tuple[ObjectSpec, ...]:
                 np.column_stack([np.array([[-0.0045, -0.0045], [0.0045, -0.0045], [0.0045, 0.0045], [-0.0045, 0.0045]]), np.zeros(4)]),
                 np.column_stack([np.array([[-0.003, -0.003], [0.003, -0.003], [0.003, 0.003], [-0.003, 0.003]]), np.full(4, 0.235)]),
             ]), (-0.1175, 0.0, 0.0), (0.0, _HALF_PI, 0.0)), "wood"),),
-            0.008, {"wood": (0.82, 0.64, 0.4)}, friction=0.55,
+            # 12 g: a hardwood stick of this size (13 cm^3 at 0.9 g/cm^3). At 8 g (pine) the simulated
+            # fingers lost it, lying flat, in 6 of 11 grasps across it (they close to ~0 mm with the
+            # stick squeezed out: Bullet's contact solver and the 6:1 finger-to-object mass ratio);
+            # at 12 g in none (tests/test_simulation_grasps.py).
+            0.012, {"wood": (0.82, 0.64, 0.4)}, friction=0.55,
         ),
         # --- mouse (2)
         _mouse("mouse_wired_black", 0.115, 0.062, 0.038, {"body": (0.1, 0.1, 0.11), "wheel": (0.35, 0.35, 0.38)}, 0.09),
@@ -703,3 +708,15 @@ def instances_of(category: str) -> list[ObjectSpec]:
     if category not in CATEGORIES:
         raise ValueError(f"unknown category {category!r}; expected one of {CATEGORIES}")
     return [s for s in CATALOGUE if s.category == category]
+
+
+def catalogue_digest() -> str:
+    """A short fingerprint of every physical property of :data:`CATALOGUE` (parts, masses,
+    frictions): results simulated with another catalogue are not mixed with this one's."""
+    import hashlib
+    import json
+    from dataclasses import asdict
+
+    text = json.dumps([asdict(s) for s in CATALOGUE], sort_keys=True, default=float)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
