@@ -75,6 +75,12 @@ def test_simulate_dataset_writes_readable_files_and_resumes(tmp_path):
     more_tries = SceneConfig(max_objects=3, max_attempts=SMALL.max_attempts + 5)
     summary = simulate_dataset(out, scenes=2, seed=11, kind_mix=(0, 1, 1), scene_config=more_tries, progress=False)
     assert summary["skipped"] == 2
+    # nor is a dataset of another object catalogue (other physics) resumed
+    meta = json.loads((out / "dataset.json").read_text())
+    meta["catalogue"] = "0" * 16
+    (out / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(StackgraspError, match=r"other settings \(catalogue\)"):
+        simulate_dataset(out, scenes=2, seed=11, kind_mix=(0, 1, 1), scene_config=SMALL, progress=False)
 
 
 def test_first_scene_makes_the_continuation_of_a_dataset(tmp_path):

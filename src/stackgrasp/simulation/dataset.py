@@ -36,7 +36,7 @@ from stackgrasp.simulation.camera import CameraIntrinsics, LightSettings, SimCam
 from stackgrasp.simulation.meshes import quaternion_to_matrix
 from stackgrasp.simulation.grasps import GraspConfig, GraspLabel, label_grasps
 from stackgrasp.simulation.labels import ObjectLabel, instance_mask, label_objects, write_scene_dota
-from stackgrasp.simulation.objects import CATEGORIES
+from stackgrasp.simulation.objects import CATEGORIES, catalogue_digest
 from stackgrasp.simulation.scene import SCENE_KINDS, SceneConfig, make_scene
 from stackgrasp.utils.parallel import run_jobs
 
@@ -298,6 +298,7 @@ def _settings(seed: int, kind_mix: tuple[int, int, int], scfg: SceneConfig, rcfg
         "render_config": asdict(rcfg),
         "camera": {"intrinsics": rcfg.intrinsics.to_dict(), "T_world_cam": rcfg.T_world_cam.tolist()},
         "grasp_config": None if gcfg is None else json.loads(json.dumps(asdict(gcfg))),
+        "catalogue": catalogue_digest(),  # the objects' physics: another catalogue makes other scenes
     }
 
 
