@@ -181,14 +181,13 @@ class SimBenchConfig:
         plus the cell's motion settings, whether settled objects leave the physics world, and the
         object catalogue's physics (:func:`~stackgrasp.simulation.objects.catalogue_digest`)."""
         from stackgrasp.robot.sim import SimCellConfig
+        from stackgrasp.simulation.objects import catalogue_digest
 
         d = asdict(self)
         for k in ("sizes", "trials", "detector_weights", "grasp_weights", "notes", "save_frames"):
             d.pop(k)
         if d["backend"] == "torch":  # folders made before the backend existed were torch runs: they stay resumable
             d.pop("backend")
-        from stackgrasp.simulation.objects import catalogue_digest
-
         cell = SimCellConfig()
         d["cell"] = {"motion": asdict(cell.motion), "remove_settled": cell.remove_settled, "kinematic_transfers": cell.kinematic_transfers}
         d["catalogue"] = catalogue_digest()

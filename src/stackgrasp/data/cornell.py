@@ -278,7 +278,11 @@ def read_object_map(path: str | PathLike[str]) -> dict[str, str]:
 
 
 def split_samples(samples: Sequence[CornellSample], cfg: CornellDataConfig) -> tuple[list[CornellSample], list[CornellSample]]:
-    """Train / val samples by the config's split (image-wise or object-wise, optional k-fold)."""
+    """Train / val samples by the config's split (image-wise or object-wise, optional k-fold).
+
+    Raises:
+        StackgraspError: a ``data.`` setting out of range (:meth:`CornellDataConfig.validate`)."""
+    cfg.validate()
     by_id = {s.id: s for s in samples}
     if cfg.split == "all":
         # every image trains, none validates (the final model of a recipe chosen elsewhere)
@@ -287,7 +291,7 @@ def split_samples(samples: Sequence[CornellSample], cfg: CornellDataConfig) -> t
         return [by_id[i] for i in sorted(by_id)], []
     if cfg.split == "image":
         groups = {i: i for i in by_id}
-    elif cfg.split == "object":
+    else:  # object (validate() admits no other)
         if not cfg.objects_file:
             raise StackgraspError(
                 "an object-wise split needs the dataset's object list (objects_file: lines 'pcdNNNN object_id'); "
@@ -298,8 +302,6 @@ def split_samples(samples: Sequence[CornellSample], cfg: CornellDataConfig) -> t
         if missing:
             raise StackgraspError(f"{cfg.objects_file}: no object id for {len(missing)} images (first: {missing[:3]})")
         groups = {i: omap[i] for i in by_id}
-    else:
-        raise StackgraspError(f"split must be 'image', 'object' or 'all', got {cfg.split!r}")
     if cfg.folds:
         train, val = kfold_split(groups, cfg.folds, cfg.fold, cfg.seed)
     elif cfg.split == "image":

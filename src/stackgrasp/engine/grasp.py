@@ -56,7 +56,6 @@ class GraspTrainTask:
         self.cfg = cfg
         self.model_cfg = cfg.model_config()
         self.model_cfg.validate()
-        cfg.data.validate()
         self.train_samples, self.val_samples = load_cornell_splits(cfg.data)
         if cfg.data.split == "all" and self.train_samples and cfg.train.val_every != 0:
             raise StackgraspError("data.split=all leaves no validation images: set train.val_every=0")
