@@ -163,4 +163,3 @@ def train_grasp_run(
     if on_start is not None:
         on_start(task)
     return cfg, Trainer(task, cfg.train, out, resume=resume, quiet=quiet).run()
-

@@ -719,4 +719,3 @@ def catalogue_digest() -> str:
 
     text = json.dumps([asdict(s) for s in CATALOGUE], sort_keys=True, default=float)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
-

@@ -89,4 +89,3 @@ def read_json(path: str | PathLike[str], what: str = "a JSON file") -> Any:
         raise FormatError(p, f"not text ({what} expected): {err}") from None
     except json.JSONDecodeError as err:
         raise FormatError(p, f"not JSON ({what} expected): {err.msg} at column {err.colno}", line=err.lineno) from None
-
