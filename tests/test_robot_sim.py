@@ -549,3 +549,47 @@ def test_a_sleeping_object_wakes_when_the_gripper_pushes_it_and_moves_as_an_awak
     drift_awake, moved_awake, touched_awake = _shove(False)
     assert moved > 0.05 and touched == touched_awake != set()
     assert moved == pytest.approx(moved_awake, abs=2e-3)
+
+
+def _creep_after_waking(nap_time: float | None) -> float:
+    """Largest pose change (m / quaternion units) of a lone object over 0.5 s, starting 0.3 s after it was woken."""
+    with SimCell.from_pile(1, 3, SimCellConfig(render=RenderConfig(light_jitter=False), nap_time=nap_time)) as cell:
+        obj = cell.world.objects[0]
+        pb.changeDynamics(obj.body, -1, activationState=pb.ACTIVATION_STATE_WAKE_UP, physicsClientId=cell.world.client)
+        cell.wait(0.3)
+        before = np.concatenate(cell.world.pose(obj))
+        cell.wait(0.5)
+        return float(np.abs(np.concatenate(cell.world.pose(obj)) - before).max())
+
+
+def test_an_object_woken_at_rest_naps_after_nap_time_and_creeps_without_naps():
+    assert _creep_after_waking(0.1) == 0.0  # asleep 0.1 s after it was found at rest: not a bit moves
+    assert _creep_after_waking(None) > 0.0  # Bullet's own rule (2 s) has not put it to sleep yet: solver creep
+
+
+def test_an_object_resting_in_the_closed_gripper_is_lifted_with_it_after_a_nap_time():
+    with SimCell.from_pile(1, 5, STILL) as cell:
+        assert cell.config.nap_time is not None
+        m = cell.config.motion
+        frame = cell.camera.capture()
+        grasp, opening = _grasp_from_truth(cell, cell.frame_truth()[0], frame, cell.arm.pose() @ cell.T_hand_eye)
+        pre = grasp.copy()
+        pre[:3, 3] -= grasp[:3, 2] * m.pre_grasp_height
+        cell.gripper.open(opening)
+        assert cell.arm.move_to(pre, m.speed, m.acceleration)
+        assert cell.arm.move_to(grasp, m.approach_speed, m.approach_acceleration)
+        cell.gripper.close()
+        cell.wait(10 * cell.config.nap_time)  # the object rests between the fingers far longer than a nap time
+        (state,) = cell.object_states()
+        z0 = state.position[2]
+        lift = grasp.copy()
+        lift[2, 3] += m.lift_height
+        assert cell.arm.move_to(lift, m.approach_speed, m.approach_acceleration)
+        (state,) = cell.object_states()
+        assert state.held and state.position[2] - z0 == pytest.approx(m.lift_height, abs=0.01)  # it came up with the fingers
+
+
+@pytest.mark.parametrize("bad", [0, -0.1, float("nan"), "0.1"])
+def test_a_nap_time_that_is_not_positive_seconds_is_a_named_error(bad):
+    with pytest.raises(StackgraspError, match="nap_time"):
+        SimCellConfig(nap_time=bad)

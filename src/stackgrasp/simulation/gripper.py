@@ -52,6 +52,7 @@ class GripperConfig:
     grip_force: float = 20.0
     finger_speed: float = 0.1
     finger_friction: float = 1.0
+    finger_spinning_friction: float = 0.002
     move_force: float = 250.0
     approach_height: float = 0.06
     clearance: float = 0.01
@@ -123,7 +124,7 @@ class SimGripper:
         )
         for j in (0, 1):
             pb.changeDynamics(
-                self.body, j, lateralFriction=cfg.finger_friction, spinningFriction=0.002, frictionAnchor=1,
+                self.body, j, lateralFriction=cfg.finger_friction, spinningFriction=cfg.finger_spinning_friction, frictionAnchor=1,
                 jointLowerLimit=0.0, jointUpperLimit=cfg.max_opening / 2, physicsClientId=client,
             )
         self._constraint = pb.createConstraint(

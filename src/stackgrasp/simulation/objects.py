@@ -599,7 +599,10 @@ def _build_catalogue() -> tuple[ObjectSpec, ...]:
         # --- tape (2): a roll of masking tape and one of electrical tape (holes through)
         _tape("tape_masking", 0.041, 0.028, 0.024, {"tape": (0.9, 0.82, 0.6), "core": (0.6, 0.45, 0.3)}, 0.06),
         _tape("tape_electrical", 0.028, 0.0185, 0.019, {"tape": (0.08, 0.12, 0.45)}, 0.03),
-        # --- plastic (3): a small water bottle, a toy brick, a food container
+        # --- plastic (3): a small water bottle, a toy brick, a food container. The paper's objects are
+        # chosen graspable by the parallel gripper (its section 3.2); the container's 70 mm lid leaves
+        # 7.5 mm on each side in the 85 mm stroke (a 120 x 80 mm lid, 2.5 mm, was lifted alone only
+        # from within 2 mm of its middle, and in half of the loop's attempts on it).
         ObjectSpec(
             "plastic_bottle", "plastic",
             (
@@ -623,8 +626,8 @@ def _build_catalogue() -> tuple[ObjectSpec, ...]:
         ObjectSpec(
             "plastic_container", "plastic",
             (
-                Part("box", (0.115, 0.075, 0.036), (0.0, 0.0, 0.0), color="body", density=0.3),
-                Part("box", (0.12, 0.08, 0.007), (0.0, 0.0, 0.0215), color="lid", density=0.6),
+                Part("box", (0.105, 0.065, 0.036), (0.0, 0.0, 0.0), color="body", density=0.3),
+                Part("box", (0.11, 0.07, 0.007), (0.0, 0.0, 0.0215), color="lid", density=0.6),
             ),
             0.06, {"body": (0.92, 0.93, 0.95), "lid": (0.15, 0.65, 0.35)}, friction=0.5,
         ),
