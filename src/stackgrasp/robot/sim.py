@@ -53,7 +53,7 @@ PyBullet client:
   and that came to rest again naps sooner (``SimCellConfig.nap_time``: at rest in every look for
   0.1 s), so the pile left behind sleeps while an object is carried away; one whose simulation
   island holds an awake body (the gripper, an object held or falling) is woken by Bullet in the
-  same step. An 8-object bench trial then takes 16 % less CPU time.
+  same step. Three bench trials of 6, 7 and 8 objects took 16 % less CPU time (22.6 s, not 27.0).
 * **Settled objects leave**: right before each capture, objects at rest in the bin or on the
   floor are removed from the physics world (``SimCellConfig.remove_settled``); they can no
   longer matter, yet resting bodies in contact cost solver time in every step.
