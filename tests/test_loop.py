@@ -484,6 +484,10 @@ def test_match_target_and_detection_correct():
     assert m.iou == pytest.approx(90 / 110) and detection_correct(m, "pen") and not detection_correct(m, "tape")
     m = match_target(np.array([100.0, 50, 10, 10, 0]), truth)
     assert m.body == 2 and not detection_correct(m, "tape")  # occluded
+    assert m.visible_ratio is None and m.to_json()["visible_ratio"] is None  # these labels carry no ratio
+    truth[1].visible_ratio = 0.91
+    m = match_target(np.array([100.0, 50, 10, 10, 0]), truth)
+    assert m.visible_ratio == 0.91 and m.to_json()["visible_ratio"] == 0.91  # logged: how covered the wrong choice was
     assert match_target(np.array([300.0, 50, 10, 10, 0]), truth).body is None
     assert match_target(np.array([300.0, 50, 10, 10, 0]), []).iou == 0.0
 

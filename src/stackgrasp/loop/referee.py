@@ -130,16 +130,22 @@ class Referee(Protocol):
 
 @dataclass(frozen=True)
 class TargetMatch:
-    """The labelled object a target box was matched to (or the best candidate below the threshold)."""
+    """The labelled object a target box was matched to (or the best candidate below the threshold).
+
+    ``visible_ratio``: the label's share of the object in view (``top_layer`` is this at least the
+    labels' threshold, 0.97); ``None`` when the label has none (visible boxes only).
+    """
 
     body: int | None
     name: str | None
     category: str | None
     iou: float
     top_layer: bool | None
+    visible_ratio: float | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return {"body": self.body, "name": self.name, "category": self.category, "iou": self.iou, "top_layer": self.top_layer}
+        return {"body": self.body, "name": self.name, "category": self.category, "iou": self.iou, "top_layer": self.top_layer,
+                "visible_ratio": self.visible_ratio}
 
 
 def match_target(box: np.ndarray, truth: Sequence[TruthLabelLike], min_iou: float = 0.25) -> TargetMatch:
@@ -158,7 +164,9 @@ def match_target(box: np.ndarray, truth: Sequence[TruthLabelLike], min_iou: floa
         return TargetMatch(None, None, None, best, False)
     t = labelled[k]
     top = getattr(t, "top_layer", None)
-    return TargetMatch(int(t.body), str(t.name), str(t.category), best, None if top is None else bool(top))
+    ratio = getattr(t, "visible_ratio", None)
+    return TargetMatch(int(t.body), str(t.name), str(t.category), best, None if top is None else bool(top),
+                       None if ratio is None else float(ratio))
 
 
 def detection_correct(match: TargetMatch, class_name: str, iou_threshold: float = 0.5) -> bool:
