@@ -386,11 +386,9 @@ class _CellPhysics:
         (SimCellConfig.nap_time). Bullet wakes it again at once when its island holds an awake body."""
         pb = import_pybullet()
 
-        lin2 = self.world.config.rest_speed**2
         calm = {}
         for o in self.world.objects:
-            lin, ang = pb.getBaseVelocity(o.body, physicsClientId=self.client)
-            if sum(v * v for v in lin) <= lin2 and sum(w * w for w in ang) <= 400 * lin2:
+            if self.world.resting(o.body):
                 calm[o.body] = k = self._calm.get(o.body, 0) + 1
                 if k == self.nap_checks:
                     pb.changeDynamics(o.body, -1, activationState=pb.ACTIVATION_STATE_SLEEP, physicsClientId=self.client)
@@ -893,16 +891,10 @@ class SimCell:
         Their state is kept for :meth:`object_states`. Only here, right before a capture, so no
         saved state that is restored later (the capture's, for :meth:`frame_truth`) predates a removal.
         """
-        pb = import_pybullet()
-
         world = self.world
-        v_lin = world.config.rest_speed
         supports = None
         for k, o in enumerate(self._objects):
-            if o.body in self._removed:
-                continue
-            lin, ang = pb.getBaseVelocity(o.body, physicsClientId=world.client)
-            if np.linalg.norm(lin) > v_lin or np.linalg.norm(ang) > 20 * v_lin:
+            if o.body in self._removed or not world.resting(o.body):
                 continue
             if supports is None:
                 supports = world.supports()

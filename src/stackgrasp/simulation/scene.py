@@ -225,17 +225,16 @@ class PileWorld:
         for _ in range(n):
             pb.stepSimulation(physicsClientId=self.client)
 
-    def at_rest(self) -> bool:
-        """True if every object moves slower than the rest thresholds."""
+    def resting(self, body: int) -> bool:
+        """True if ``body`` moves slower than the rest thresholds (``rest_speed`` m/s, ``20 * rest_speed`` rad/s)."""
         pb = import_pybullet()
 
-        v_lin = self.config.rest_speed
-        v_ang = self.config.rest_speed * 20
-        for obj in self.objects:
-            lin, ang = pb.getBaseVelocity(obj.body, physicsClientId=self.client)
-            if np.linalg.norm(lin) > v_lin or np.linalg.norm(ang) > v_ang:
-                return False
-        return True
+        lin, ang = pb.getBaseVelocity(body, physicsClientId=self.client)
+        return math.hypot(*lin) <= self.config.rest_speed and math.hypot(*ang) <= 20 * self.config.rest_speed
+
+    def at_rest(self) -> bool:
+        """True if every object moves slower than the rest thresholds (:meth:`resting`)."""
+        return all(self.resting(obj.body) for obj in self.objects)
 
     def settle(self, max_time: float | None = None, check_every: int = 12) -> bool:
         """Step until all objects rest or ``max_time`` (s, default ``config.settle_time``) passes; True if at rest."""
