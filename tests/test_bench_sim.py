@@ -172,6 +172,23 @@ def test_depth_rule_and_clearance_reach_the_pipeline_and_the_json(tmp_path):
         run_sim_benchmark(SimBenchConfig(sizes=(2,), trials=1, depth_rule="top").validate(), tmp_path / "a", progress=False, trial_fn=fake_trial)
 
 
+def test_tta_and_the_pipelines_own_rules_are_part_of_the_benchmark(tmp_path, monkeypatch):
+    from functools import partial
+
+    from stackgrasp.loop import demo
+    from stackgrasp.models.detection.tta import D4_VIEWS
+
+    cfg = SimBenchConfig(sizes=(2,), trials=1, tta=True).validate()
+    assert cfg.pipeline_config().detector_tta == D4_VIEWS and SimBenchConfig().pipeline_config().detector_tta is None
+    ident = cfg.identity()
+    assert ident["tta"] is True and ident["pipeline"]["detector_tta"] == list(D4_VIEWS)
+    assert json.loads(json.dumps(ident)) == ident  # what bench.json holds compares equal to it on resume
+    run_sim_benchmark(cfg, tmp_path / "a", progress=False, trial_fn=fake_trial)
+    with pytest.raises(StackgraspError, match="other settings .*pipeline"):  # the same flags, a pipeline default changed
+        monkeypatch.setattr(demo, "PipelineConfig", partial(demo.PipelineConfig, cover_rise_m=0.02))
+        run_sim_benchmark(SimBenchConfig(sizes=(2,), trials=1, tta=True).validate(), tmp_path / "a", progress=False, trial_fn=fake_trial)
+
+
 @pytest.mark.parametrize(
     "args, message",
     [(["--objects", "0-3"], "--objects"), (["--objects", "2-30"], "1..22"), (["--trials", "0"], "--trials"),

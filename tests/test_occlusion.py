@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from stackgrasp.errors import StackgraspError
 from stackgrasp.pipeline import GraspPipeline, PipelineConfig, target_order
 from stackgrasp.pipeline.depth import points_in_rbox
-from stackgrasp.pipeline.occlusion import cover_rise, covered
+from stackgrasp.pipeline.occlusion import cover_area, covered
 
 TABLE = 0.6
 UNDER = np.array([100.0, 100.0, 120.0, 20.0, 0.0])  # a bar lying on the table
@@ -31,51 +31,83 @@ def _crossed(under_top: float = 0.58, thickness: float = 0.015, offset: float = 
     return d
 
 
-def test_the_bar_underneath_is_covered_by_the_rise_of_the_one_on_it():
+F = (500.0, 500.0)  # fx, fy (px)
+
+
+def _area(d: np.ndarray, mask: np.ndarray) -> float:
+    """The area (m^2) of the pixels ``mask`` at their depths: the independent sum."""
+    z = d[mask].astype(np.float64)
+    return float(np.sum(z * z)) / (F[0] * F[1])
+
+
+def _inside(shape: tuple[int, int], box: np.ndarray) -> np.ndarray:
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    return points_in_rbox(np.stack([xx + 0.5, yy + 0.5], -1), box)
+
+
+def test_the_bar_underneath_is_covered_by_the_raised_surface_of_the_one_on_it():
     d = _crossed()
     boxes = np.stack([UNDER, OVER])
-    # overlap: the upper bar (0.565 m); the lower bar's own part: 0.58 m -> it rises 15 mm above the lower bar
-    assert cover_rise(d, boxes, 0) == pytest.approx(0.015, abs=1e-6)
-    # the upper bar shows its own surface there, 15 mm above all the lower one shows of itself: no evidence
-    assert cover_rise(d, boxes, 1) == float("-inf")
-    assert cover_rise(d, boxes, 1, occluder_margin_m=None) == pytest.approx(0.0, abs=1e-6)
-    assert covered(d, boxes, 0.008).tolist() == [True, False]
-    assert covered(d, boxes, 0.02).tolist() == [False, False]  # a rise below the threshold says nothing
-    assert covered(d, boxes[::-1], 0.008).tolist() == [False, True]  # follows the box, not its rank
+    # the overlap is the upper bar's surface (0.565 m), 15 mm above the lower bar's own part (0.58 m)
+    expected = _area(d, _inside(d.shape, UNDER) & np.isclose(d, 0.565))
+    assert cover_area(d, boxes, 0, F, 0.008) == pytest.approx(expected, rel=0.1)
+    # the upper bar shows its own surface there, at its own top: nothing raised over it
+    assert cover_area(d, boxes, 1, F, 0.008) == 0.0
+    assert cover_area(d, boxes, 1, F, 0.008, occluder_margin_m=None) == 0.0
+    assert covered(d, boxes, F, 0.008, 50e-6).tolist() == [True, False]
+    assert covered(d, boxes, F, 0.02, 50e-6).tolist() == [False, False]  # a rise below the threshold says nothing
+    assert covered(d, boxes, F, 0.008, 2 * expected).tolist() == [False, False]  # nor does too small an area
+    assert covered(d, boxes[::-1], F, 0.008, 50e-6).tolist() == [False, True]  # follows the box, not its rank
+
+
+def test_an_occluder_over_a_corner_of_a_loose_box_is_found_by_its_raised_points():
+    """The occluder's box is loose: most of its overlap with the lower bar is the bar's own surface,
+    so the overlap's median shows no rise, yet the strip the occluder really covers does."""
+    d = np.full((200, 200), TABLE, np.float32)
+    _paint(d, UNDER, 0.58)
+    loose = np.array([150.0, 100.0, 60.0, 60.0, 0.0])  # x 120..180, y 70..130: the bar's right end and beyond
+    _paint(d, np.array([155.0, 100.0, 10.0, 60.0, 0.0]), 0.565)  # the occluder itself: a 10 px strip across the bar
+    boxes = np.stack([UNDER, loose])
+    over = _inside(d.shape, UNDER) & _inside(d.shape, loose)
+    assert np.median(d[over]) == pytest.approx(0.58)  # the overlap is mostly the bar's surface
+    assert cover_area(d, boxes, 0, F, 0.008) == pytest.approx(_area(d, over & np.isclose(d, 0.565)), rel=0.15)
+    assert covered(d, boxes, F, 0.008, 50e-6)[0]
 
 
 def test_no_overlap_one_box_or_missing_depth_says_nothing():
     d = _crossed()
     apart = np.stack([UNDER, [100.0, 170.0, 40.0, 20.0, 0.0]])
-    assert cover_rise(d, apart, 0) == float("-inf")
-    assert cover_rise(d, UNDER[None], 0) == float("-inf")
+    assert cover_area(d, apart, 0, F, 0.008) == 0.0
+    assert cover_area(d, UNDER[None], 0, F, 0.008) == 0.0
     holes = d.copy()
     holes[90:111, 90:111] = np.nan  # the overlap is all holes
-    assert cover_rise(holes, np.stack([UNDER, OVER]), 0) == float("-inf")
+    assert cover_area(holes, np.stack([UNDER, OVER]), 0, F, 0.008) == 0.0
     holes[90:111, 90:111] = 0.0
-    assert not covered(holes, np.stack([UNDER, OVER]), 0.0).any()
+    assert not covered(holes, np.stack([UNDER, OVER]), F, 0.0, 1e-9).any()
 
 
 def test_only_the_first_candidates_are_tested():
     d = _crossed()
     boxes = np.stack([OVER, UNDER])
-    assert covered(d, boxes, 0.008, candidates=1).tolist() == [False, False]
-    assert covered(d, boxes, 0.008, candidates=2).tolist() == [False, True]
+    assert covered(d, boxes, F, 0.008, 50e-6, candidates=1).tolist() == [False, False]
+    assert covered(d, boxes, F, 0.008, 50e-6, candidates=2).tolist() == [False, True]
 
 
 @settings(max_examples=40, deadline=None)
 @given(theta=st.floats(0, 180), thickness=st.floats(0.003, 0.05), under_top=st.floats(0.50, 0.595),
        offset=st.floats(-0.2, 0.2))
-def test_the_rise_is_the_upper_objects_thickness_at_any_crossing_angle_and_camera_height(theta, thickness, under_top, offset):
+def test_the_raised_area_is_the_upper_objects_pixels_at_their_depth_at_any_crossing_angle_and_height(theta, thickness,
+                                                                                                      under_top, offset):
     over = np.array([100.0, 100.0, 120.0, 20.0, theta])
     d = _crossed(under_top, thickness, offset, over)
     boxes = np.stack([UNDER, over])
-    if abs(np.sin(np.radians(theta))) < 0.2:  # nearly parallel: the upper bar hides most of the lower one,
-        assert cover_rise(d, boxes, 1) <= 1e-5  # and has no part of its own when they coincide (-inf)
+    assert cover_area(d, boxes, 1, F, 0.001, occluder_margin_m=None) == 0.0  # the upper bar: its own top in the overlap
+    if abs(np.sin(np.radians(theta))) < 0.2:  # nearly parallel: the upper bar hides most of the lower one
         return
-    assert cover_rise(d, boxes, 0) == pytest.approx(thickness, abs=1e-5)
-    assert cover_rise(d, boxes, 1, occluder_margin_m=None) == pytest.approx(0.0, abs=1e-5)
-    assert cover_rise(d, boxes, 1) == (float("-inf") if thickness > 0.005 + 1e-6 else pytest.approx(0.0, abs=1e-5))
+    upper = _inside(d.shape, UNDER) & np.isclose(d, under_top - thickness + offset)
+    assert cover_area(d, boxes, 0, F, 0.5 * thickness) == pytest.approx(_area(d, upper), rel=0.15)
+    assert cover_area(d, boxes, 0, F, 1.5 * thickness) == 0.0  # no point rises that far
 
 
 def test_an_object_tilted_over_another_is_not_covered_by_it():
@@ -85,15 +117,14 @@ def test_an_object_tilted_over_another_is_not_covered_by_it():
     bar = np.array([60.0, 100.0, 20.0, 120.0, 0.0])  # a bar 10 mm high along y at x = 60
     _paint(d, bar, TABLE - 0.010)
     tilted = np.array([100.0, 100.0, 100.0, 60.0, 0.0])  # x 50..150: its left end lies on the bar
-    h, w = d.shape
-    yy, xx = np.mgrid[0:h, 0:w]
-    inside = points_in_rbox(np.stack([xx + 0.5, yy + 0.5], -1), tilted)
+    inside = _inside(d.shape, tilted)
+    xx = np.mgrid[0:200, 0:200][1]
     top = TABLE - 0.040 - 0.030 * (150 - (xx + 0.5)) / 100  # 40 mm high at the right end, 70 mm over the bar
     d[inside] = top[inside]
     boxes = np.stack([tilted, bar])
-    assert cover_rise(d, boxes, 0, occluder_margin_m=None) > 0.008  # the old rule took it for covered
-    assert not covered(d, boxes, 0.008)[0]
-    assert covered(d, boxes, 0.008)[1]  # the bar is under it
+    assert cover_area(d, boxes, 0, F, 0.008, occluder_margin_m=None) > 50e-6  # without the occluder check: covered
+    assert not covered(d, boxes, F, 0.008, 50e-6)[0]
+    assert covered(d, boxes, F, 0.008, 50e-6)[1]  # the bar is under it
 
 
 def test_target_order_puts_covered_after_uncovered_and_avoided_after_both():
@@ -137,9 +168,11 @@ def test_the_pipeline_takes_an_uncovered_detection_of_its_own_detector_first(ris
     assert given_.target == 0 and given_.counts["covered"] == 0
 
 
-def test_cover_rise_is_validated():
+def test_cover_rise_and_area_are_validated():
     with pytest.raises(StackgraspError, match="cover_rise_m"):
         PipelineConfig(cover_rise_m=-0.001).validate()
+    with pytest.raises(StackgraspError, match="cover_min_area_m2"):
+        PipelineConfig(cover_min_area_m2=0.0).validate()
     assert PipelineConfig(cover_rise_m=None).validate().cover_rise_m is None
 
 
@@ -147,10 +180,10 @@ def test_the_test_runs_in_the_given_order_and_stops_at_the_wanted_uncovered():
     d = _crossed()
     apart = np.array([40.0, 170.0, 40.0, 20.0, 0.0])
     boxes = np.stack([UNDER, OVER, apart])
-    assert covered(d, boxes, 0.008).tolist() == [True, False, False]
-    assert covered(d, boxes, 0.008, wanted=1).tolist() == [True, False, False]  # 0 covered, 1 clear: stop
-    assert covered(d, boxes, 0.008, order=[1, 0, 2], wanted=1).tolist() == [False, False, False]  # 1 clear first
-    assert covered(d, boxes, 0.008, order=[2, 0, 1], wanted=2, candidates=2).tolist() == [True, False, False]
+    assert covered(d, boxes, F, 0.008, 50e-6).tolist() == [True, False, False]
+    assert covered(d, boxes, F, 0.008, 50e-6, wanted=1).tolist() == [True, False, False]  # 0 covered, 1 clear: stop
+    assert covered(d, boxes, F, 0.008, 50e-6, order=[1, 0, 2], wanted=1).tolist() == [False, False, False]  # 1 clear first
+    assert covered(d, boxes, F, 0.008, 50e-6, order=[2, 0, 1], wanted=2, candidates=2).tolist() == [True, False, False]
 
 
 def test_clear_never_moves_to_a_covered_detection():

@@ -140,6 +140,7 @@ class SimBenchConfig:
     grasp_weights: str | None = None
     depth_rule: str = "corners"
     clearance: float = 0.005
+    tta: bool = False
     max_consecutive_failures: int = 3
     avoid_failed: bool = True
     backend: str | None = "torch"
@@ -174,12 +175,13 @@ class SimBenchConfig:
     def pipeline_config(self):
         from stackgrasp.loop.demo import pipeline_config
 
-        return pipeline_config(self.collision_aware, self.depth_rule, self.clearance)
+        return pipeline_config(self.collision_aware, self.depth_rule, self.clearance, self.tta)
 
     def identity(self) -> dict[str, Any]:
         """What a trial's result depends on (compared on resume): all but sizes, trials, paths and notes,
-        plus the cell's motion settings, whether settled objects leave the physics world, and the
-        object catalogue's physics (:func:`~stackgrasp.simulation.objects.catalogue_digest`)."""
+        plus the cell's motion settings, whether settled objects leave the physics world, the
+        object catalogue's physics (:func:`~stackgrasp.simulation.objects.catalogue_digest`) and
+        every setting of the pipeline (its defaults too, so a folder run under another rule is refused)."""
         from stackgrasp.robot.sim import SimCellConfig
         from stackgrasp.simulation.objects import catalogue_digest
 
@@ -191,6 +193,7 @@ class SimBenchConfig:
         cell = SimCellConfig()
         d["cell"] = {"motion": asdict(cell.motion), "remove_settled": cell.remove_settled, "kinematic_transfers": cell.kinematic_transfers}
         d["catalogue"] = catalogue_digest()
+        d["pipeline"] = json.loads(json.dumps(asdict(self.pipeline_config())))  # every setting, the cover test's too
         return d
 
     def to_json(self) -> dict[str, Any]:

@@ -42,7 +42,7 @@ def main() -> None:
 @pipeline_options("on")
 @click.option("--threads", default=2, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
 def demo(out_dir: str | None, n_objects: int, seed: int, detector_weights: str | None, grasp_weights: str | None,
-         collision_aware: str, depth_rule: str, clearance: float, backend: str, threads: int) -> None:
+         collision_aware: str, depth_rule: str, clearance: float, tta: bool, backend: str, threads: int) -> None:
     """Clear a simulated pile of stacked objects end to end with the committed models: a line per attempt,
     an annotated frame per step, a contact sheet and a summary in the run folder."""
     from stackgrasp.loop.demo import run_demo
@@ -52,7 +52,7 @@ def demo(out_dir: str | None, n_objects: int, seed: int, detector_weights: str |
 
         torch.set_num_threads(threads)
     run_demo(out_dir, n_objects, seed, detector_weights, grasp_weights, collision_aware, echo=click.echo,
-             depth_rule=depth_rule, clearance=clearance, backend=None if backend == "auto" else backend)
+             depth_rule=depth_rule, clearance=clearance, backend=None if backend == "auto" else backend, tta=tta)
 
 
 def _register() -> None:

@@ -250,7 +250,7 @@ def bench_backends(n_frames: int, repeats: int, seed: int, detector_weights: str
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @executor_options
 def bench_sim(objects: str, trials: int, workers: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,
-              backend: str, executor: str, address: str | None, seed: int, avoid_failed: bool, detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
+              tta: bool, backend: str, executor: str, address: str | None, seed: int, avoid_failed: bool, detector_weights: str | None, grasp_weights: str | None, out_dir: str | None, save_frames: bool,
               json_path: str | None, plot_path: str | None, quiet: bool) -> None:
     """The simulated Table 5: fresh stacked piles cleared by the loop; per pile size top-object detection,
     HGSR, declutter rate, grasp success and erroneous touches per attempt, perception time."""
@@ -261,7 +261,7 @@ def bench_sim(objects: str, trials: int, workers: int, perception: str, collisio
         raise StackgraspError(f"--workers: expected at least 1, got {workers}")
     cfg = SimBenchConfig(sizes=parse_sizes(objects), trials=trials, perception=perception, collision_aware=collision_aware,
                          seed=seed, detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
-                         clearance=clearance, avoid_failed=avoid_failed, save_frames=save_frames,
+                         clearance=clearance, tta=tta, avoid_failed=avoid_failed, save_frames=save_frames,
                          backend=None if backend == "auto" else backend).validate()
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
@@ -269,7 +269,8 @@ def bench_sim(objects: str, trials: int, workers: int, perception: str, collisio
     report = run_sim_benchmark(cfg, out, workers=workers, progress=not quiet, executor=executor, address=address)
     click.echo(markdown_table(report))
     c = report["config"]
-    click.echo(f"perception {perception}, collision-aware {collision_aware}, depth rule {depth_rule} (clearance {clearance:g} m), "
+    click.echo(f"perception {perception}{' (stage 1 with TTA x8)' if tta else ''}, collision-aware {collision_aware}, "
+               f"depth rule {depth_rule} (clearance {clearance:g} m), "
                f"networks on {cfg.backend}, {'failures not repeated' if avoid_failed else 'failures repeated'}, seed {seed}; "
                f"{c['trials_run']} trials run, {c['trials_resumed']} resumed, {c['wall_s']:.0f} s on {workers} worker(s)"
                f"{' (Ray)' if executor == 'ray' else ''}; results in {out}")

@@ -27,13 +27,16 @@ backend_option = click.option(
 
 
 def pipeline_options(collision_default: str) -> Callable[[Any], Any]:
-    """``--collision-aware`` (default ``collision_default``), ``--depth-rule``, ``--clearance`` and ``--backend``."""
+    """``--collision-aware`` (default ``collision_default``), ``--depth-rule``, ``--clearance``, ``--tta`` and ``--backend``."""
     options = (
         collision_aware_option(collision_default),
         click.option("--depth-rule", type=click.Choice(["corners", "centre", "top"]), default="corners", show_default=True,
                      help="Grasp depth rule of the pipeline (corners: the paper's)."),
         click.option("--clearance", default=0.005, show_default=True, type=float,
                      help="Metres the TCP stops above the surface the corners rule finds (the pipeline's surface_clearance_m)."),
+        click.option("--tta", is_flag=True,
+                     help="Stage-1 test-time augmentation: fuse the detections of the 8 flips / quarter turns of each frame "
+                          "(8 stage-1 forwards per frame; the pipeline's detector_tta)."),
         backend_option,
     )
 

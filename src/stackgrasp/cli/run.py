@@ -30,7 +30,7 @@ def run_group() -> None:
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write an annotated frame per step.")
 @click.option("--threads", default=1, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
 def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_aware: str, depth_rule: str, clearance: float,
-            backend: str, detector_weights: str | None, grasp_weights: str | None, max_attempts: int | None, max_failures: int,
+            tta: bool, backend: str, detector_weights: str | None, grasp_weights: str | None, max_attempts: int | None, max_failures: int,
             avoid_failed: bool, overlays: bool, threads: int) -> None:
     """Clear one simulated pile with the loop, a line per step; the run folder gets every row and the summary."""
     from stackgrasp.benchmarks.sim import SimBenchConfig, parse_sizes
@@ -47,7 +47,7 @@ def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_
     parse_sizes(str(n_objects))
     cfg = SimBenchConfig(sizes=(n_objects,), trials=1, perception=perception, collision_aware=collision_aware, seed=seed,
                          detector_weights=detector_weights, grasp_weights=grasp_weights, depth_rule=depth_rule,
-                         clearance=clearance, avoid_failed=avoid_failed, backend=None if backend == "auto" else backend).validate()
+                         clearance=clearance, tta=tta, avoid_failed=avoid_failed, backend=None if backend == "auto" else backend).validate()
     for note in cfg.notes:
         click.echo(f"note: {note}", err=True)
     pipe = load_pipeline(cfg.detector_weights, cfg.grasp_weights, cfg.pipeline_config(), backend=cfg.backend)
@@ -73,7 +73,7 @@ def run_sim(out_dir: str, n_objects: int, seed: int, perception: str, collision_
 @click.option("--max-failures", default=3, show_default=True, type=click.IntRange(min=1), help="Consecutive failed attempts that stop the loop.")
 @avoid_failed_option
 @click.option("--threads", default=0, show_default=True, type=int, help="torch intra-op threads (0: leave as is).")
-def run_robot(cell_path: str, out_dir: str, dry_run: bool, collision_aware: str, depth_rule: str, clearance: float, backend: str,
+def run_robot(cell_path: str, out_dir: str, dry_run: bool, collision_aware: str, depth_rule: str, clearance: float, tta: bool, backend: str,
               detector_weights: str | None, grasp_weights: str | None, max_attempts: int | None, max_failures: int,
               avoid_failed: bool, threads: int) -> None:
     """Clear a pile on the real cell of CELL (UR arm, Robotiq 2F-85, RealSense D415), a line per step; every
@@ -93,7 +93,7 @@ def run_robot(cell_path: str, out_dir: str, dry_run: bool, collision_aware: str,
     det, grasp, notes = resolve_models(detector_weights, grasp_weights)
     for note in notes:
         click.echo(f"note: {note}", err=True)
-    pipe_cfg = pipeline_config(collision_aware, depth_rule, clearance)
+    pipe_cfg = pipeline_config(collision_aware, depth_rule, clearance, tta)
     on_move = (lambda T, v, a, q: click.echo("  dry run: " + format_move(T, v, a, q))) if dry_run else None
     on_gripper = (lambda name, value: click.echo(f"  dry run: gripper {name}" + ("" if value is None else f" {value:.4g}"))) if dry_run else None
     with open_cell(cell_cfg, dry_run=dry_run, on_move=on_move, on_gripper=on_gripper) as cell:  # devices first: fail fast

@@ -61,12 +61,16 @@ COLLISION_CHOICES: dict[str, tuple[str, str]] = {
 last *and* prefers a target whose best grasp is clear; ``rank`` / ``reject`` act on the grasps only."""
 
 
-def pipeline_config(collision_aware: str = "off", depth_rule: str = "corners", clearance: float = 0.005) -> PipelineConfig:
+def pipeline_config(collision_aware: str = "off", depth_rule: str = "corners", clearance: float = 0.005,
+                    tta: bool = False) -> PipelineConfig:
     """The pipeline settings the demo, ``run sim`` and ``bench sim`` expose, checked (one-line :class:`StackgraspError`).
 
     ``collision_aware``: a key of :data:`COLLISION_CHOICES`. ``clearance`` is the corners rule's
-    ``surface_clearance_m`` (metres, in ``[0, MAX_CLEARANCE)``).
+    ``surface_clearance_m`` (metres, in ``[0, MAX_CLEARANCE)``). ``tta``: stage 1 fuses the 8 views
+    of :data:`~stackgrasp.models.detection.tta.D4_VIEWS` (``detector_tta``).
     """
+    from stackgrasp.models.detection.tta import D4_VIEWS
+
     if collision_aware not in COLLISION_CHOICES:
         raise StackgraspError(f"--collision-aware: expected one of {', '.join(COLLISION_CHOICES)}, got {collision_aware!r}")
     grasps, target = COLLISION_CHOICES[collision_aware]
@@ -74,7 +78,7 @@ def pipeline_config(collision_aware: str = "off", depth_rule: str = "corners", c
         raise StackgraspError(f"--clearance: expected metres in [0, {MAX_CLEARANCE:g}), got {clearance!r}")
     try:
         return PipelineConfig(depth_rule=depth_rule, collision_aware=grasps, target_choice=target,
-                              surface_clearance_m=float(clearance)).validate()
+                              surface_clearance_m=float(clearance), detector_tta=D4_VIEWS if tta else None).validate()
     except StackgraspError as err:
         raise StackgraspError(f"pipeline settings: {err}") from None
 
@@ -114,10 +118,11 @@ def run_demo(
     depth_rule: str = "corners",
     clearance: float = 0.005,
     backend: str | None = None,
+    tta: bool = False,
 ) -> tuple[LoopResult, Path]:
     """Clear one simulated pile (module docstring); returns the loop's result and the contact sheet's path.
 
-    ``collision_aware``, ``depth_rule``, ``clearance``: the pipeline's settings (:func:`pipeline_config`);
+    ``collision_aware``, ``depth_rule``, ``clearance``, ``tta``: the pipeline's settings (:func:`pipeline_config`);
     ``backend``: where its networks run (:func:`~stackgrasp.pipeline.load_pipeline`; ``None``: the faster installed).
 
     Raises:
@@ -133,7 +138,7 @@ def run_demo(
     out = Path(out_dir) if out_dir is not None else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     if (out / ROWS).exists():
         raise StackgraspError(f"{out}: already holds a run ({ROWS}); choose another --out")
-    pcfg = pipeline_config(collision_aware, depth_rule, clearance)
+    pcfg = pipeline_config(collision_aware, depth_rule, clearance, tta)
     det, grasp, notes = resolve_models(detector_weights, grasp_weights)
     for note in notes:
         echo(f"note: {note}")

@@ -26,10 +26,11 @@ class PipelineConfig:
             best-scored of the first ``target_candidates`` whose best grasp is free of
             collisions, else the best-scored: :mod:`~stackgrasp.pipeline.pipeline`).
         target_candidates: how many detections ``clear`` may run stage 2 on.
-        cover_rise_m: a detection is *covered* when the depth where its box overlaps another
-            detection's rises more than this above its own top (:mod:`~stackgrasp.pipeline.occlusion`);
+        cover_rise_m, cover_min_area_m2: a detection is *covered* when, where its box overlaps
+            another detection's, the depth image shows at least ``cover_min_area_m2`` of that one's
+            surface more than ``cover_rise_m`` above its own top (:mod:`~stackgrasp.pipeline.occlusion`);
             covered detections among the first ``target_candidates`` are tried after the others
-            (``None``: no test, the paper's order).
+            (``cover_rise_m=None``: no test, the paper's order).
         avoid_iou: a detection overlapping one of the caller's ``avoid_boxes`` at a rotated IoU
             above this is tried last (:mod:`~stackgrasp.pipeline.pipeline`).
         stroke_m: the gripper's widest opening (2F-85: 0.085 m); openings are clamped to it.
@@ -79,6 +80,7 @@ class PipelineConfig:
     target_choice: str = "score"
     target_candidates: int = 3
     cover_rise_m: float | None = 0.008
+    cover_min_area_m2: float = 50e-6
     avoid_iou: float = 0.5
     stroke_m: float = 0.085
     finger_width_m: float = 0.022
@@ -122,6 +124,8 @@ class PipelineConfig:
             raise StackgraspError(f"target_candidates must be a whole number >= 1, got {self.target_candidates!r}")
         if self.cover_rise_m is not None and not self.cover_rise_m >= 0:
             raise StackgraspError(f"cover_rise_m must be >= 0 (or None), got {self.cover_rise_m}")
+        if not self.cover_min_area_m2 > 0:
+            raise StackgraspError(f"cover_min_area_m2 must be > 0 (m^2), got {self.cover_min_area_m2}")
         if not 0.0 <= self.avoid_iou < 1.0:
             raise StackgraspError(f"avoid_iou must be in [0, 1), got {self.avoid_iou}")
         if self.zone_width not in ("gripper", "rect"):

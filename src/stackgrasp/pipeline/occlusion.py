@@ -6,19 +6,27 @@ depth image can tell which of two overlapping objects is on top: where the boxes
 ``A`` and ``B`` overlap, the visible surface belongs to the upper one.
 
 Rule: detection ``A`` is **covered** when, for some other detection ``B`` whose box overlaps
-``A``'s in at least ``min_overlap_px`` pixels, the median depth of the overlap lies more than
-``min_rise_m`` nearer the camera than ``A``'s own top -- the 25th percentile of the depths in
-``A``'s box outside ``B``'s (the object's higher parts, robust to the table between its
-edges), **and** the overlap is ``B``'s surface: its median lies no more than
-``occluder_margin_m`` (5 mm) above ``B``'s own highest part, the 5th percentile of the depths
-in ``B``'s box outside ``A``'s (when ``B`` has at least 10 valid depths there). A covered
-object has something on it that rises above its own top; an object lying on ``B`` shows its
-own surface in the overlap, at or below its top. An object *tilted* over ``B`` rises in the
-overlap above the rest of itself too, but that rise is also far above anything ``B`` shows
-of itself: the second condition keeps it uncovered. Missing depths (0 / NaN)
-are left out; with fewer than 10 valid depths in the overlap, or in ``A``'s own part fewer than
-10 or than 20 % of ``A``'s pixels (a sliver beside a nearly coincident box is mostly edge and
-table), the pair says nothing. Depths are metres along the optical axis of a camera looking down at the pile.
+``A``'s in at least ``min_overlap_px`` pixels, the overlap holds at least ``min_area_m2`` of
+*raised* surface: points more than ``min_rise_m`` nearer the camera than ``A``'s own top -- the
+25th percentile of the depths in ``A``'s box outside ``B``'s (the object's higher parts, robust
+to the table between its edges) -- that are ``B``'s surface: no more than ``occluder_margin_m``
+(5 mm) above ``B``'s own highest part, the 5th percentile of the depths in ``B``'s box outside
+``A``'s (when ``B`` has at least 10 valid depths there; else every raised point counts). A
+point's area is that of its pixel at its depth, ``z**2 / (fx * fy)``, so the threshold means the
+same for any camera and height (at 0.6 m and ``fx = fy = 534`` px, 50 mm^2 is 40 pixels).
+
+Raised points, not the overlap's median: an occluder that crosses only a corner or an edge of
+``A``'s box, or whose own box is loose, leaves an overlap that is mostly ``A``'s surface and
+table. (On the first frames of 840 simulated piles, 40 per size 2-8 of bench seeds 0, 1 and 2,
+the target was a top-layer object of its class in 93.0 % of them with this rule, in 92.3 % with
+the overlap's median at 8 mm, the rule before it, and in 89.9 % in plain score order.)
+An object lying on ``B`` shows its own surface in the overlap, at or below its top. An object
+*tilted* over ``B`` rises in the overlap above the rest of itself too, but that rise is also far
+above anything ``B`` shows of itself: the second condition keeps it uncovered. Missing depths
+(0 / NaN) are left out; with fewer than 10 valid depths in the overlap, or in ``A``'s own part
+fewer than 10 or than 20 % of ``A``'s pixels (a sliver beside a nearly coincident box is mostly
+edge and table), the pair says nothing. Depths are metres along the optical axis of a camera
+looking down at the pile.
 
 The pipeline tries covered detections after the others (score order within each group);
 it never drops one, since an occluder stage 1 missed leaves nothing better to try.
@@ -31,26 +39,30 @@ import numpy as np
 from stackgrasp.geometry import rbox_to_corners
 from stackgrasp.pipeline.depth import box_window_mask, pixel_window
 
-__all__ = ["cover_rise", "covered"]
+__all__ = ["cover_area", "covered"]
 
 MIN_VALID = 10
 MIN_OWN_SHARE = 0.2
 OCCLUDER_MARGIN_M = 0.005
 
 
-def cover_rise(depth: np.ndarray, boxes: np.ndarray, k: int, min_overlap_px: int = 15,
-               occluder_margin_m: float | None = OCCLUDER_MARGIN_M) -> float:
-    """How far (metres) the highest overlap of detection ``k``'s box with another box of ``boxes``
-    ``(n, 5)`` (image px) rises above ``k``'s own top (module docstring); ``-inf`` when no pair says
-    anything. ``depth`` is ``(H, W)`` metres. A box's pixels are those OpenCV fills for its polygon.
-    ``occluder_margin_m``: a pair whose overlap rises more than this above the other box's own
-    highest part says nothing (``None``: no such check)."""
+def cover_area(depth: np.ndarray, boxes: np.ndarray, k: int, focal_px: tuple[float, float], min_rise_m: float,
+               min_overlap_px: int = 15, occluder_margin_m: float | None = OCCLUDER_MARGIN_M) -> float:
+    """The largest raised area (m^2) that another box of ``boxes`` ``(n, 5)`` (image px) shows over
+    detection ``k``'s box: points of their overlap more than ``min_rise_m`` above ``k``'s own top
+    and on the other object's surface (module docstring); 0.0 when no pair says anything.
+
+    ``depth`` is ``(H, W)`` metres; ``focal_px`` the camera's ``(fx, fy)`` in pixels. A box's pixels
+    are those OpenCV fills for its polygon. ``occluder_margin_m``: raised points more than this
+    above the other box's own highest part are not its surface (``None``: no such check).
+    """
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
     if len(b) < 2:
-        return float("-inf")
+        return 0.0
+    fx, fy = (float(f) for f in focal_px)
     corners = rbox_to_corners(b)  # (n, 4, 2)
     lo, hi = corners.min(1), corners.max(1)  # axis-aligned bounds: most pairs are apart
-    best = float("-inf")
+    best = 0.0
     for j in range(len(b)):
         if j == k or (lo[j] > hi[k]).any() or (hi[j] < lo[k]).any():
             continue
@@ -67,18 +79,20 @@ def cover_rise(depth: np.ndarray, boxes: np.ndarray, k: int, min_overlap_px: int
         zi, za = d[overlap & valid], d[a & ~other & valid]
         if len(zi) < MIN_VALID or len(za) < max(MIN_VALID, MIN_OWN_SHARE * a.sum()):
             continue
-        z_overlap = float(np.median(zi))
+        raised = zi[zi < float(np.percentile(za, 25)) - min_rise_m]
         if occluder_margin_m is not None:
             zb = d[other & ~a & valid]
-            if len(zb) >= MIN_VALID and float(np.percentile(zb, 5)) - z_overlap > occluder_margin_m:
-                continue  # the overlap rises above all B shows of itself: not B's surface
-        best = max(best, float(np.percentile(za, 25)) - z_overlap)
+            if len(zb) >= MIN_VALID:
+                raised = raised[raised >= float(np.percentile(zb, 5)) - occluder_margin_m]  # B's surface, not above it
+        best = max(best, float(np.sum(raised * raised)) / (fx * fy))
     return best
 
 
-def covered(depth: np.ndarray, boxes: np.ndarray, min_rise_m: float, min_overlap_px: int = 15,
-            candidates: int | None = None, order: list[int] | None = None, wanted: int | None = None) -> np.ndarray:
-    """``(n,)`` bool: detection ``i`` of ``boxes`` ``(n, 5)`` is covered (module docstring).
+def covered(depth: np.ndarray, boxes: np.ndarray, focal_px: tuple[float, float], min_rise_m: float, min_area_m2: float,
+            min_overlap_px: int = 15, candidates: int | None = None, order: list[int] | None = None,
+            wanted: int | None = None) -> np.ndarray:
+    """``(n,)`` bool: detection ``i`` of ``boxes`` ``(n, 5)`` is covered (module docstring): another
+    box shows at least ``min_area_m2`` of raised surface over it (:func:`cover_area`).
 
     Detections are tested in ``order`` (default: their own), at most ``candidates`` of them,
     stopping once ``wanted`` uncovered ones were found; the untested ones read ``False``.
@@ -90,7 +104,7 @@ def covered(depth: np.ndarray, boxes: np.ndarray, min_rise_m: float, min_overlap
         todo = todo[:candidates]
     clear = 0
     for k in todo:
-        out[k] = cover_rise(depth, b, k, min_overlap_px) > min_rise_m
+        out[k] = cover_area(depth, b, k, focal_px, min_rise_m, min_overlap_px) >= min_area_m2
         clear += not out[k]
         if wanted is not None and clear >= wanted:
             break
