@@ -8,10 +8,12 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from stackgrasp.errors import StackgraspError
 from stackgrasp.loop import AttemptRecord, LoopConfig, judge_attempt, read_attempts, rescore_run, run_cell, summarize
-from stackgrasp.loop.motion import carry_waypoints, lift_pose, pick_poses, pre_grasp_pose
+from stackgrasp.loop.motion import carry_waypoints, half_turned, lift_pose, object_frame, pick_poses, pre_grasp_pose, release_pose
 from stackgrasp.loop.referee import Referee, detection_correct, erroneous_touches, match_target
 from stackgrasp.loop.report import annotate_step, contact_sheet
 from stackgrasp.pipeline import Grasp3D, PipelineResult
@@ -55,7 +57,8 @@ class FakeCell:
     held after closing, lost in the lift; ``slip_carry``: lost on the way to the bin;
     ``wrong``: the next object comes up instead; ``knock``: closes on nothing and the last
     object falls off the table; ``no_grasp``: the pipeline finds no grasp on the target;
-    ``block``: the pre-grasp pose is not reached; ``fault``: the arm raises a RobotError.
+    ``block``: the pre-grasp pose is not reached; ``fault``: the arm raises a RobotError;
+    ``refuse_centred``: a success whose carry the gate refuses unless it heads for the place point.
     """
 
     def __init__(self, n: int, script: list[str], grasp_T: np.ndarray | None = None, touches: list[dict] | None = None):
@@ -138,6 +141,8 @@ class _Arm(Arm):
             raise RobotError("protective stop")
         if c.behaviour() == "refuse" and c.phase == "approach":
             raise LimitError("workspace", "TCP z = -0.0100 m is outside [0.000, 0.750] m")
+        if c.behaviour() == "refuse_centred" and c.phase == "carry" and not np.allclose(T[:2, 3], PLACE[:2, 3]):
+            raise LimitError("workspace", "TCP x = 0.9000 m is outside [-0.300, 0.560] m")
         c.moves.append((c.phase, np.array(T), speed, acceleration))
         phase = c.phase
         if c.after_close is not None:  # without a referee no phase is named: the two moves after closing
@@ -166,7 +171,8 @@ class _Grip(Gripper):
 
     def open(self, width=None):
         c = self.cell
-        if c.in_hand is not None and np.allclose(c.hand[:3, 3], PLACE[:3, 3]):  # over the bin (either twin)
+        over_bin = np.linalg.norm(c.hand[:2, 3] - PLACE[:2, 3]) <= LoopConfig().max_place_offset + 1e-9 and np.isclose(c.hand[2, 3], PLACE[2, 3])
+        if c.in_hand is not None and over_bin:  # at the place pose (either twin, off its point by at most the place offset)
             c.in_hand.in_bin, c.in_hand.in_workspace, c.in_hand.held = True, False, False
         elif c.in_hand is not None:
             c.in_hand.held = False
@@ -178,7 +184,7 @@ class _Grip(Gripper):
         c, objs = self.cell, self.cell.remaining()
         c.after_close = 0
         b = c.behaviour()
-        if b in ("success", "slip_lift", "slip_carry", "creep"):
+        if b in ("success", "slip_lift", "slip_carry", "creep", "refuse_centred"):
             c.in_hand = objs[0]
         elif b == "wrong":
             c.in_hand = objs[1]
@@ -259,7 +265,7 @@ def test_pose_sequence_sent_to_the_arm_by_hand():
     T = pose(R, [0.1, 0.2, 0.05])
     cell = FakeCell(1, ["success"], grasp_T=T)
     run(cell, pre_grasp_height=0.1, lift_height=0.15, carry_height=0.35, speed=0.3, acceleration=1.0, approach_speed=0.05,
-        approach_acceleration=0.2, carry_acceleration=0.6, slow_distance=0.02)
+        approach_acceleration=0.2, carry_acceleration=0.6, slow_distance=0.02, place_object_centre=False)
     phases = [m[0] for m in cell.moves]
     assert phases == ["observe", "approach", "descend", "descend", "lift", "lift", "carry", "carry", "retreat", "retreat", "observe"]
     pos = [m[1][:3, 3] for m in cell.moves]
@@ -355,6 +361,69 @@ def test_twins_are_the_same_grasp_and_the_one_that_turns_less_is_taken():
     assert not flag
     got, flag = nearest_twin(PLACE, pose(rz(100.0) @ PLACE[:3, :3], [0, 0, 0]), pose(rz(150.0) @ PLACE[:3, :3], [0, 0, 0]))
     assert flag  # 150 vs 80 degrees
+
+
+def rz(deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@settings(max_examples=60, deadline=None)
+@given(cam_yaw=st.floats(-180, 180), cam_xy=st.tuples(st.floats(-0.1, 0.1), st.floats(-0.1, 0.1)),
+       centre=st.tuples(st.floats(-0.15, 0.15), st.floats(-0.15, 0.15), st.floats(0.004, 0.04)),
+       long_yaw=st.floats(-180, 180), along=st.floats(-0.09, 0.09), grasp_yaw=st.floats(-180, 180), tall=st.booleans())
+def test_release_pose_puts_the_held_objects_centre_on_the_place_point_with_its_long_side_along_x(
+        cam_yaw, cam_xy, centre, long_yaw, along, grasp_yaw, tall):
+    # a top-down camera 0.6 m above the table; an object whose centre and long side (base yaw) are known, its image
+    # box made by projecting them; a top-down grasp at the object's centre height, `along` metres down its long side
+    intr = CameraIntrinsics(416, 416, 533.9, 533.9, 207.5, 207.5)
+    T_base_cam = pose(DOWN @ rz(cam_yaw), [cam_xy[0], cam_xy[1], 0.6])
+    c = np.array(centre)
+    axis = rz(long_yaw)[:, 0]
+    to_cam = np.linalg.inv(T_base_cam)
+    uv = []
+    for p in (c, c + 0.05 * axis):
+        q = to_cam[:3, :3] @ p + to_cam[:3, 3]
+        uv.append([intr.fx * q[0] / q[2] + intr.cx, intr.fy * q[1] / q[2] + intr.cy])
+    (u, v), (u2, v2) = uv
+    theta = np.degrees(np.arctan2(-(v2 - v), u2 - u))  # image angles CCW with y down
+    box = np.array([u, v, 20.0, 90.0, theta - 90.0]) if tall else np.array([u, v, 90.0, 20.0, theta])  # the same box twice
+    Tg = pose(DOWN @ rz(grasp_yaw), c + along * axis)
+    T_obj = object_frame(Tg, T_base_cam, box, intr)
+    np.testing.assert_allclose(T_obj[:3, 3], c, atol=1e-6)
+    assert abs(abs(T_obj[:3, 0] @ axis) - 1.0) < 1e-6 and np.allclose(T_obj[:3, 2], Tg[:3, 2])
+    for lifted in (pose(DOWN, [0.0, 0.0, 0.3]), pose(DOWN @ rz(grasp_yaw), [0.0, 0.0, 0.3])):
+        T, turned = release_pose(PLACE, Tg, T_obj, 1.0, lifted)
+        M = T @ np.linalg.inv(Tg)  # the rigid motion the held object makes from the grasp to the release
+        np.testing.assert_allclose(M[:3, :3] @ c + M[:3, 3], PLACE[:3, 3], atol=1e-6)  # its centre on the place point
+        assert abs(abs((M[:3, :3] @ axis) @ PLACE[:3, 0]) - 1.0) < 1e-6  # its long side along the place pose's x
+        np.testing.assert_allclose(T[:3, 2], PLACE[:3, 2], atol=1e-9)  # released with the place pose's approach
+        other = (half_turned(PLACE) if not turned else PLACE) @ np.linalg.inv(T_obj) @ Tg  # the twin not taken turns more
+        from stackgrasp.robot.motion import rotation_angle
+        assert rotation_angle(lifted[:3, :3], T[:3, :3]) <= rotation_angle(lifted[:3, :3], other[:3, :3]) + 1e-9
+        np.testing.assert_allclose(np.linalg.norm(T[:2, 3] - PLACE[:2, 3]), abs(along), atol=1e-6)  # the TCP off by the grasp's offset
+    if abs(along) > 0.02:  # a cap on the offset moves the TCP towards the place point, down to the cap
+        T, _ = release_pose(PLACE, Tg, T_obj, 0.02)
+        np.testing.assert_allclose(np.linalg.norm(T[:2, 3] - PLACE[:2, 3]), 0.02, atol=1e-9)
+
+
+def test_the_loop_releases_the_object_centred_over_the_place_point_unless_told_not_to():
+    # the fake's object box centre (100, 200) px of its 64 x 48 image, seen at the grasp's depth, is metres from the
+    # grasp: far beyond the cap, so the TCP stops max_place_offset (0.12 m) from the place point
+    for centred, offset in ((True, 0.12), (False, 0.0)):
+        cell = FakeCell(1, ["success"])
+        row = run(cell, place_object_centre=centred).rows[0]
+        place = [m[1] for m in cell.moves if m[0] == "carry"][-1]
+        np.testing.assert_allclose(np.linalg.norm(place[:2, 3] - PLACE[:2, 3]), offset, atol=1e-9)
+        assert place[2, 3] == PLACE[2, 3] and row.outcome == "success"
+        assert row.grasp["place_offset_m"] == offset and row.grasp["place_centred"] is centred
+    # an arm whose gate refuses the centred release: the carry goes on to the place pose itself, and the object in
+    cell = FakeCell(1, ["refuse_centred"])
+    row = run(cell).rows[0]
+    carry = [m[1] for m in cell.moves if m[0] == "carry"]
+    np.testing.assert_allclose(carry[-1][:3, 3], PLACE[:3, 3])
+    assert row.outcome == "success" and row.grasp["place_centred"] is False and row.grasp["place_offset_m"] == 0.0
+    assert row.grasp["place_refused"].startswith("place: refused move (workspace limit)")
 
 
 def test_motion_helpers():

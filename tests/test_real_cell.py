@@ -121,8 +121,12 @@ def test_dry_run_of_one_attempt_on_a_simulated_frame(tmp_path):
     (row,) = res.rows
     assert row.outcome == "success" and row.stop == "attempt_limit"  # by the dry-run gripper's pretended sensor
     lim = cfg.limits.motion_limits()
-    # the carry to the bin (the pose or its half-turn twin) is planned and gated too
+    # the carry to the bin is planned and gated too. Centring the held object over the bin pose turns the wrist too
+    # far for this cell's joint-step limit, so the gate refuses it and the TCP goes to the bin pose itself (or its twin)
+    assert row.grasp["place_centred"] is False and row.grasp["place_offset_m"] == 0.0
+    assert row.grasp["place_refused"].startswith("place: refused move (joint_step limit)")
     assert any(np.allclose(T[:3, 3], cfg.T_base_bin[:3, 3]) and np.allclose(T[:3, 2], cfg.T_base_bin[:3, 2]) for T, _, _ in moves)
+    assert row.moves["place"] is True
     assert np.allclose(moves[-1][0], observe)  # and back to observe
     assert len(moves) >= 6 and all(lim.contains(T) and v <= lim.max_speed and a <= lim.max_acceleration for T, v, a in moves)
     grasp = np.asarray(row.grasp["T_base_grasp"])

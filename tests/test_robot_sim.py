@@ -449,6 +449,46 @@ def test_objects_settled_in_the_bin_or_on_the_floor_leave_the_world_and_still_co
         assert cell.removed == {} and cell.object_states()[0].in_bin  # switched off: it stays
 
 
+def test_in_the_bin_means_inside_its_footprint_and_low_enough_not_to_bridge_its_walls():
+    # the rule read from the pose alone (no physics step): standing up inside counts, lying across the rim does not
+    with SimCell.from_pile(1, 7, STILL) as cell:
+        b, c = cell.config.bin, cell.world.client
+        o = cell.world.objects[0]
+        half = np.asarray(b.inner_size) / 2
+
+        def put(x, y, lowest, upright=False):
+            q = pb.getQuaternionFromEuler([0.0, math.pi / 2, 0.0] if upright else [0.0, 0.0, 0.0])
+            pb.resetBasePositionAndOrientation(o.body, [x, y, 1.0], q, physicsClientId=c)
+            z = 1.0 + lowest - cell.world.aabb(o)[0][2]
+            pb.resetBasePositionAndOrientation(o.body, [x, y, z], q, physicsClientId=c)
+            st = cell.object_states()[0]
+            assert abs(float(cell.world.aabb(o)[0][2]) - lowest) < 1e-9
+            return st
+
+        cx, cy = b.centre
+        rim = b.wall_height
+        assert put(cx, cy, b.floor_thickness).in_bin  # lying on the floor
+        upright = put(cx, cy, b.floor_thickness, upright=True)
+        assert upright.in_bin and upright.position[2] > b.floor_thickness + 0.05  # standing on end: its centre well up
+        assert put(cx, cy, rim - b.inside_depth - 1e-3).in_bin  # on something else in the bin
+        assert not put(cx, cy, rim - b.inside_depth + 1e-3).in_bin  # as high as the walls' tops: bridging them
+        assert not put(cx + half[0] + 0.005, cy, b.floor_thickness).in_bin  # centre beyond the inner footprint
+        assert not put(cx, cy - half[1] - 0.005, b.floor_thickness).in_bin
+
+
+def test_the_bin_holds_the_catalogues_longest_object_and_stays_out_of_the_cameras_view():
+    from stackgrasp.robot.sim import BinConfig
+    from stackgrasp.simulation.objects import CATALOGUE
+
+    b = BinConfig()
+    longest = max(float(spec.extents()[0]) for spec in CATALOGUE)
+    assert longest < max(b.inner_size) - 0.05  # lying along the long side, 2.5 cm to spare at each end
+    cfg = SimCellConfig()
+    K = cfg.render.intrinsics
+    half_view = max(K.cx + 0.5, K.width - K.cx - 0.5) / K.fx * cfg.render.camera_height  # half the view on the table, x
+    assert b.centre[0] - b.inner_size[0] / 2 - b.wall_thickness > half_view  # the walls start beyond what the camera sees
+
+
 def test_frame_boxes_are_the_truths_boxes_without_the_top_layer_test():
     with SimCell.from_pile(4, 1, STILL) as cell:
         cell.camera.capture()

@@ -20,8 +20,9 @@ finds the TCP stops), so the table can say which depth rule works best.
 
 The cell and the loop run with their defaults (``SimCellConfig()``, ``LoopConfig.for_cell``):
 transfers at the cell's limits, only the end of the descent and the start of the lift slow,
-objects settled in the bin taken out of the physics world. Their motion settings are part of
-a run's identity, so a folder of trials run with other settings is never resumed.
+objects settled in the bin taken out of the physics world, the held object released centred
+over the bin. Their motion settings, the bin and the release rule are part of a run's
+identity, so a folder of trials run with other settings is never resumed.
 
 Metrics per pile size and overall (all trials pooled); rates are fractions in [0, 1], ``None``
 when undefined (no attempt):
@@ -179,7 +180,7 @@ class SimBenchConfig:
 
     def identity(self) -> dict[str, Any]:
         """What a trial's result depends on (compared on resume): all but sizes, trials, paths and notes,
-        plus the cell's motion settings, whether settled objects leave the physics world, the
+        plus the cell's motion settings and bin, the loop's release rule, whether settled objects leave the physics world, the
         object catalogue's physics (:func:`~stackgrasp.simulation.objects.catalogue_digest`) and
         every setting of the pipeline (its defaults too, so a folder run under another rule is refused)."""
         from stackgrasp.robot.sim import SimCellConfig
@@ -190,8 +191,12 @@ class SimBenchConfig:
             d.pop(k)
         if d["backend"] == "torch":  # folders made before the backend existed were torch runs: they stay resumable
             d.pop("backend")
-        cell = SimCellConfig()
-        d["cell"] = {"motion": asdict(cell.motion), "remove_settled": cell.remove_settled, "kinematic_transfers": cell.kinematic_transfers}
+        from stackgrasp.loop import LoopConfig
+
+        cell, loop = SimCellConfig(), LoopConfig()
+        d["cell"] = json.loads(json.dumps({"motion": asdict(cell.motion), "remove_settled": cell.remove_settled,
+                                           "kinematic_transfers": cell.kinematic_transfers, "bin": asdict(cell.bin)}))  # as read back
+        d["loop"] = {"place_object_centre": loop.place_object_centre, "max_place_offset": loop.max_place_offset}
         d["catalogue"] = catalogue_digest()
         d["pipeline"] = json.loads(json.dumps(asdict(self.pipeline_config())))  # every setting, the cover test's too
         return d

@@ -11,13 +11,21 @@ approach axis (the third column of the rotation) and ``t`` the grasp position:
   whatever the approach);
 * carry: from the lift pose straight up to ``carry_height`` (when it is lower), then across at
   that height to above the place pose, in the place pose's orientation (:func:`carry_waypoints`);
-* place: the cell's place pose above the bin.
+* place: the cell's place pose above the bin. With the held object's frame known
+  (:func:`object_frame`: the target box's centre at the grasp's depth, x along its long side,
+  z the grasp's approach), the place pose is where that frame goes (:func:`release_pose`): the
+  object's centre over the place point, its long side along the place pose's x, the hand
+  holding it as it held it at the grasp. The TCP then ends up off the place point by the
+  grasp's offset from the object's centre (at most ``max_offset``: beyond it the object lands
+  off-centre by the rest); a long object grasped near one end is released over the middle of
+  the bin instead of with one end over a wall.
 
 Twins. A pose and the same pose turned half a turn about its approach axis (:func:`half_turned`)
 are the same grasp, or the same release, for a parallel-jaw gripper (its two fingers are alike).
 The loop executes whichever of the two turns the tool less (:func:`nearest_twin`): the grasp
 relative to the observation pose it starts from, the place pose relative to the lifted tool and
-to the observation pose it returns to.
+to the observation pose it returns to. A release pose's twin turns the object's frame half a
+turn about its own centre (:func:`release_pose`), which releases the object the same way.
 
 Poses are ``(4, 4)`` float64 homogeneous matrices; heights in metres.
 """
@@ -28,10 +36,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stackgrasp.pipeline.frames import check_rigid
+from stackgrasp.pipeline.frames import Pinhole, check_rigid, closing_direction_cam
 from stackgrasp.robot.motion import rotation_angle
 
-__all__ = ["PickPoses", "carry_waypoints", "half_turned", "lift_pose", "nearest_twin", "pick_poses", "pre_grasp_pose"]
+__all__ = ["PickPoses", "carry_waypoints", "half_turned", "lift_pose", "nearest_twin", "object_frame", "pick_poses",
+           "pre_grasp_pose", "release_pose"]
 
 
 def pre_grasp_pose(T_base_grasp: np.ndarray, height: float) -> np.ndarray:
@@ -107,3 +116,56 @@ def nearest_twin(T: np.ndarray, *references: np.ndarray) -> tuple[np.ndarray, bo
         return max((rotation_angle(np.asarray(r, dtype=np.float64)[:3, :3], X[:3, :3]) for r in references), default=0.0)
 
     return (Q, True) if worst(Q) < worst(P) - 1e-9 else (P, False)
+
+
+def object_frame(T_base_grasp: np.ndarray, T_base_cam: np.ndarray, box_px: np.ndarray, intr: Pinhole) -> np.ndarray:
+    """``(4, 4)`` base-frame pose of the object a grasp holds, as its image box shows it.
+
+    Origin: the box centre ``(cx, cy)`` (pixels) seen at the grasp's depth (the grasp TCP's z in
+    the camera frame). z: the grasp's approach axis. x: the box's long side (``w`` at angle
+    ``theta`` degrees CCW in the image, or ``h`` at ``theta + 90`` when ``h > w``; ties: ``w``),
+    made perpendicular to z. y = z x x. When the long side runs along the approach (impossible
+    for a camera looking along it), the grasp's own x is used.
+    """
+    Tg = check_rigid(T_base_grasp, "T_base_grasp")
+    Tc = check_rigid(T_base_cam, "T_base_cam")
+    cx, cy, w, h, theta = (float(v) for v in np.asarray(box_px, dtype=np.float64).reshape(5))
+    z_cam = float((np.linalg.inv(Tc) @ Tg)[2, 3])
+    centre_cam = np.array([(cx - intr.cx) / intr.fx * z_cam, (cy - intr.cy) / intr.fy * z_cam, z_cam, 1.0])
+    long_deg = theta if w >= h else theta + 90.0
+    axis = Tc[:3, :3] @ closing_direction_cam(np.array(long_deg), intr)
+    z = Tg[:3, 2]
+    x = axis - (axis @ z) * z
+    if np.linalg.norm(x) < 1e-6:
+        x = Tg[:3, 0]
+    x = x / np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = x, np.cross(z, x), z
+    T[:3, 3] = (Tc @ centre_cam)[:3]
+    return T
+
+
+def release_pose(place_pose: np.ndarray, T_base_grasp: np.ndarray, T_base_object: np.ndarray, max_offset: float,
+                 *references: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The hand pose ``(4, 4)`` that puts the held object's frame on ``place_pose`` (module docstring), and whether
+    the object's frame was turned half a turn (the twin that turns the tool less towards ``references``; ties: not).
+
+    The hand holds the object as at the grasp: ``T = P @ inv(T_base_object) @ T_base_grasp`` with
+    ``P`` the place pose or its :func:`half_turned` twin. The TCP's offset from the place point
+    (perpendicular to the place pose's z) is cut to ``max_offset`` metres, moving the TCP
+    towards the place point.
+    """
+    P = check_rigid(place_pose, "place_pose")
+    X = np.linalg.inv(check_rigid(T_base_object, "T_base_object")) @ check_rigid(T_base_grasp, "T_base_grasp")
+
+    def worst(T: np.ndarray) -> float:
+        return max((rotation_angle(np.asarray(r, dtype=np.float64)[:3, :3], T[:3, :3]) for r in references), default=0.0)
+
+    A, B = P @ X, half_turned(P) @ X
+    T, turned = (B, True) if worst(B) < worst(A) - 1e-9 else (A, False)
+    d = T[:3, 3] - P[:3, 3]
+    d_perp = d - (d @ P[:3, 2]) * P[:3, 2]
+    n = float(np.linalg.norm(d_perp))
+    if n > max_offset:
+        T[:3, 3] -= d_perp * (1.0 - max_offset / n)
+    return T, turned

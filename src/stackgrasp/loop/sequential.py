@@ -12,7 +12,9 @@ One step::
     -> descend along the approach to the grasp pose (fast, the last ``slow_distance`` slow), close
     -> lift straight up (base z; the first ``slow_distance`` slow) by ``lift_height``, or to the
        carry height when that is higher -> carry (across at the carry height when the place pose
-       is lower) to the place pose -> open (release) to the opening it came with
+       is lower) to the place pose, with the held object's centre over its point and the
+       object's long side along its x (``place_object_centre``) -> open (release) to the
+       opening it came with
     -> back to the observation pose (first straight up to the carry height when below it);
        judge the attempt; log it
 
@@ -67,7 +69,9 @@ stopped short by contact (its fast or its slow part): the gripper closes where i
 force-limited stop, as on the real cell) and the row says so in ``moves``. A pick pose the arm's safety gate refuses
 (:class:`~stackgrasp.robot.limits.LimitError`: outside the workspace box, too tilted) is not
 reached either: refused pre-grasp or grasp poses make the attempt ``blocked`` (the row's
-``refused`` says which limit); refused lift or carry poses are skipped. Any other
+``refused`` says which limit); refused lift or carry poses are skipped. A centred release
+(``place_object_centre``) the gate refuses, or any move of the carry to it, is given up for the
+place pose itself, from where the arm is (the row's ``grasp`` says ``place_refused``). Any other
 :class:`~stackgrasp.robot.interfaces.RobotError`, or a refused observation or retreat pose,
 stops the loop.
 """
@@ -83,7 +87,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from stackgrasp.loop import referee as R
-from stackgrasp.loop.motion import carry_waypoints, lift_pose, nearest_twin, pick_poses, pre_grasp_pose
+from stackgrasp.loop.motion import carry_waypoints, lift_pose, nearest_twin, object_frame, pick_poses, pre_grasp_pose, release_pose
 from stackgrasp.loop.records import AttemptRecord, summarize
 from stackgrasp.loop.runlog import RunLog
 from stackgrasp.pipeline.frames import check_rigid
@@ -146,6 +150,10 @@ class LoopConfig:
         failed_grasp_angle_deg: degrees between closing directions (modulo 180) within which it does.
         avoid_failed_targets: pass the target boxes of the failed attempts since the last success
             to the perception as ``avoid_boxes`` (module docstring).
+        place_object_centre: release the held object centred over the place point, its long
+            side along the place pose's x (:func:`~stackgrasp.loop.motion.release_pose`, from the
+            target box and the grasp); ``False``: the TCP goes to the place pose itself.
+        max_place_offset: the most the TCP may be off the place point for that (metres).
         match_iou: least IoU for the referee to identify the target object.
         detection_iou: IoU above which a target counts as correctly detected (Table 5: 0.5).
         truth_every_step: ask the referee for the full truth (top-layer test) at every step, not
@@ -172,6 +180,8 @@ class LoopConfig:
     failed_grasp_radius: float = 0.015
     failed_grasp_angle_deg: float = 20.0
     avoid_failed_targets: bool = True
+    place_object_centre: bool = True
+    max_place_offset: float = 0.12
     match_iou: float = 0.25
     detection_iou: float = 0.5
     truth_every_step: bool = False
@@ -189,6 +199,8 @@ class LoopConfig:
                      "carry_acceleration"):
             if not getattr(self, name) > 0:
                 raise StackgraspError(f"LoopConfig.{name}: must be > 0, got {getattr(self, name)}")
+        if not self.max_place_offset >= 0:
+            raise StackgraspError(f"LoopConfig.max_place_offset: must be >= 0, got {self.max_place_offset}")
         if not self.slow_distance >= 0:
             raise StackgraspError(f"LoopConfig.slow_distance: must be >= 0, got {self.slow_distance}")
         if self.grasp_rank < 0:
@@ -367,7 +379,39 @@ def _describe_target(ctx: _Ctx, obs: _Observation, rec: AttemptRecord) -> R.Targ
     return match
 
 
-def _execute(ctx: _Ctx, grasp: Any, rec: AttemptRecord) -> tuple[Sequence[Any] | None, bool]:
+def _release(ctx: _Ctx, obs: _Observation, T_grasp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The place move's targets: ``(centred, plain)``. ``plain`` is the place pose itself (the nearer twin);
+    ``centred`` puts the held object's centre over the place point (:func:`~stackgrasp.loop.motion.release_pose`),
+    or is ``plain`` without ``LoopConfig.place_object_centre`` or a target box, or when the arm's safety gate
+    (its ``limits.contains``, when it has one) would refuse it or the carry above it."""
+    refs = (ctx.arm.pose(), ctx.observation_pose)
+    plain = nearest_twin(ctx.place_pose, *refs)[0]
+    box = obs.result.target_box if ctx.cfg.place_object_centre else None
+    if box is None:
+        return plain, plain
+    T_obj = object_frame(T_grasp, obs.T_base_cam, box, obs.frame.intrinsics)
+    T, _ = release_pose(ctx.place_pose, T_grasp, T_obj, ctx.cfg.max_place_offset, *refs)
+    contains = getattr(getattr(ctx.arm, "limits", None), "contains", None)
+    if callable(contains) and not all(contains(P) for P in (T, *carry_waypoints(T, T, ctx.cfg.carry_height))):
+        return plain, plain
+    return T, plain
+
+
+def _carry_centred(ctx: _Ctx, start: np.ndarray, place: np.ndarray, rec: AttemptRecord) -> str | None:
+    """The carry from ``start`` to a centred release; stops at the first move the safety gate refuses and returns
+    why (``None``: all sent)."""
+    moves = [*carry_waypoints(start, place, ctx.cfg.carry_height), place]
+    for k, T in enumerate(moves):
+        name = "place" if k == len(moves) - 1 else f"carry_{k}"
+        try:
+            rec.moves[name] = ctx.move(T, holding=True)
+        except LimitError as err:
+            rec.moves[name] = False
+            return f"{name}: {err}"
+    return None
+
+
+def _execute(ctx: _Ctx, obs: _Observation, grasp: Any, rec: AttemptRecord) -> tuple[Sequence[Any] | None, bool]:
     """The pick's motions; returns (states after the lift or None, holding after closing)."""
     cfg = ctx.cfg
     T_grasp, rec.grasp["half_turned"] = nearest_twin(grasp.T_base_grasp, ctx.arm.pose())
@@ -404,10 +448,18 @@ def _execute(ctx: _Ctx, grasp: Any, rec: AttemptRecord) -> tuple[Sequence[Any] |
     lifted = list(ctx.referee.object_states()) if ctx.referee is not None else None
     if ctx.holding(grip, "after_lift"):
         ctx.phase("carry")
-        place = nearest_twin(poses.place, ctx.arm.pose(), ctx.observation_pose)[0]
-        for k, T in enumerate(carry_waypoints(lift, place, cfg.carry_height)):
-            ctx.pick_move(T, rec, f"carry_{k}", holding=True)
-        ctx.pick_move(place, rec, "place", holding=True)
+        place, plain = _release(ctx, obs, poses.grasp)
+        refused = _carry_centred(ctx, lift, place, rec) if place is not plain else None
+        if place is plain or refused is not None:  # the place pose itself (refused moves skipped)
+            start = lift if refused is None else ctx.arm.pose()  # from where the centred carry stopped
+            if refused is not None:
+                rec.grasp["place_refused"] = refused
+            place = plain
+            for k, T in enumerate(carry_waypoints(start, place, cfg.carry_height)):
+                ctx.pick_move(T, rec, f"carry_{k}", holding=True)
+            ctx.pick_move(place, rec, "place", holding=True)
+        rec.grasp["place_centred"] = place is not plain
+        rec.grasp["place_offset_m"] = round(float(np.linalg.norm((place[:3, 3] - ctx.place_pose[:3, 3])[:2])), 4)
         ctx.holding(grip, "at_place")
     ctx.phase("release")
     grip["released_m"] = float(ctx.gripper.open(grip["opened_m"]))  # as wide as it came: the object is free
@@ -505,7 +557,7 @@ def _step(ctx: _Ctx, index: int, attempt: int) -> AttemptRecord:
                                      ctx.cfg.failed_grasp_angle_deg)
         grasp = res.grasps[rank]
         rec.grasp = {**_grasp_json(grasp, rank), "skipped_repeats": skipped}
-        lifted, holding_close = _execute(ctx, grasp, rec)
+        lifted, holding_close = _execute(ctx, obs, grasp, rec)
         executed = "closed_m" in rec.gripper
         if not executed:
             why = f"refused by the safety gate ({rec.refused})" if rec.refused else "the pre-grasp pose could not be reached"

@@ -65,8 +65,9 @@ class MotionLimits:
     Attributes:
         workspace_min, workspace_max: corners (metres, base frame) of the box the TCP target
             must lie in. The defaults cover the simulated cell: the table's workspace
-            (+-0.19 m) with room for the pre-grasp and observation poses, the bin at
-            x = 0.40 m, and nothing below the table top (z = 0).
+            (+-0.19 m) with room for the pre-grasp and observation poses, the bin
+            centred at x = 0.42 m (TCP within 0.12 m of its centre when the held object
+            is centred over it), and nothing below the table top (z = 0).
         max_speed: highest TCP speed (m/s) a move may ask for (UR5: about 1 m/s).
         max_acceleration: highest TCP acceleration (m/s^2).
         max_tilt_deg: largest angle between the tool's approach axis and straight down

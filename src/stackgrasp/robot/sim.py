@@ -216,16 +216,23 @@ class BinConfig:
     """The bin: an open static box standing on the table beside the workspace, outside the camera's view.
 
     ``centre`` (x, y) metres; ``inner_size`` (x, y) inside dimensions; walls ``wall_height``
-    above the table and ``wall_thickness`` thick; a floor plate ``floor_thickness`` thick.
+    above the table and ``wall_thickness`` thick; a floor plate ``floor_thickness`` thick. The
+    default, 0.34 x 0.26 m inside, holds the catalogue's longest object (the kitchen knife,
+    0.263 m) lying along x with room to spare; its walls start at x = 0.24 m, just outside what
+    the observation camera sees at the table (+-0.234 m). An object is in the bin when its
+    centre lies inside the inner footprint and its lowest point at least ``inside_depth`` below
+    the rim: resting inside, standing or lying, and not bridging the walls.
     """
 
-    centre: tuple[float, float] = (0.40, 0.0)
-    inner_size: tuple[float, float] = (0.24, 0.22)
+    centre: tuple[float, float] = (0.42, 0.0)
+    inner_size: tuple[float, float] = (0.34, 0.26)
     wall_height: float = 0.08
     wall_thickness: float = 0.01
     floor_thickness: float = 0.005
     place_clearance: float = 0.12
     """TCP height above the rim at :attr:`SimCell.place_pose`."""
+    inside_depth: float = 0.02
+    """How far below the rim (m) an object's lowest point must be to count as in the bin."""
 
 
 @dataclass(frozen=True)
@@ -290,7 +297,7 @@ class ObjectState:
 
     ``position`` ``(3,)`` world metres of the object frame (its centre of mass);
     ``in_workspace``: :meth:`PileWorld.in_workspace`; ``in_bin``: its centre inside the bin's
-    inner footprint and below the rim; ``held``: touched by both fingers and resting on
+    inner footprint and its lowest point ``BinConfig.inside_depth`` below the rim; ``held``: touched by both fingers and resting on
     nothing (no support contact with the table, the bin or another object).
     """
 
@@ -880,7 +887,8 @@ class SimCell:
         world, g = self.world, self._physics.gripper
         b = self.config.bin
         p = world.pose(o)[0]
-        in_bin = bool(np.all(np.abs(p[:2] - b.centre) <= np.asarray(b.inner_size) / 2) and p[2] < b.wall_height)
+        lowest = float(world.aabb(o)[0][2])
+        in_bin = bool(np.all(np.abs(p[:2] - b.centre) <= np.asarray(b.inner_size) / 2) and lowest < b.wall_height - b.inside_depth)
         left, right = g.finger_contacts(o.body)
         held = bool(left and right and not (supports.get(o.body, set()) - {g.body}))
         return ObjectState(o.body, k + 1, o.spec.name, o.spec.category, p, bool(world.in_workspace(o)), in_bin, held)
