@@ -143,6 +143,25 @@ def test_a_folder_simulated_with_another_object_catalogue_is_refused(tmp_path, m
         run_sim_benchmark(CFG, tmp_path, progress=False, trial_fn=fake_trial)
 
 
+@pytest.mark.parametrize("change", ["bin", "release"])
+def test_a_folder_run_with_another_bin_or_release_rule_is_refused(tmp_path, monkeypatch, change):
+    import stackgrasp.loop as loop
+    import stackgrasp.robot.sim as sim
+
+    run_sim_benchmark(CFG, tmp_path, progress=False, trial_fn=fake_trial)
+    assert json.loads((tmp_path / "bench.json").read_text())["cell"]["bin"]["inner_size"] == list(sim.BinConfig().inner_size)
+    assert run_sim_benchmark(CFG, tmp_path, progress=False, trial_fn=fake_trial)["config"]["trials_resumed"] == 6  # as read back
+    if change == "bin":  # the earlier 0.24 x 0.22 m bin
+        old = sim.SimCellConfig(bin=sim.BinConfig(inner_size=(0.24, 0.22)))
+        monkeypatch.setattr(sim, "SimCellConfig", lambda: old)
+        key = "cell"
+    else:  # the TCP to the place pose itself
+        monkeypatch.setattr(loop, "LoopConfig", lambda: loop.sequential.LoopConfig(place_object_centre=False))
+        key = "loop"
+    with pytest.raises(StackgraspError, match=rf"other settings \({key}\)"):
+        run_sim_benchmark(CFG, tmp_path, progress=False, trial_fn=fake_trial)
+
+
 def test_config_validation():
     for kw, what in (({"trials": 0}, "--trials"), ({"perception": "magic"}, "--perception"), ({"collision_aware": "maybe"}, "--collision-aware"),
                      ({"seed": -1}, "--seed"), ({"sizes": (2, 40)}, "--objects"), ({"grasp_weights": "/nonexistent/g.pt"}, "grasp weights"),
