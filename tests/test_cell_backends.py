@@ -179,7 +179,7 @@ def test_one_attempt_on_a_simulated_pile_through_the_real_backends(tmp_path):
         ("grasp", Gt, slow),
         ("lift_start", _with_position(Gt, Gt[:3, 3] + [0.0, 0.0, m.slow_distance]), slow),
         ("lift", _with_position(Gt, [*Gt[:2, 3], lift_z]), carrying),
-        ("place", None, carrying),  # the carry: straight to the bin pose (it and the lift are at the carry height)
+        ("place", None, carrying),  # the carry: straight to the release over the bin (it and the lift are at the carry height)
         ("retreat", observe, fast),
     ]
     assert list(row.moves) == [name for name, _, _ in expected] and all(row.moves.values())
@@ -193,7 +193,11 @@ def test_one_attempt_on_a_simulated_pile_through_the_real_backends(tmp_path):
     assert len(moves) == len(expected)
     for (name, T, (v, a)), got in zip(expected, moves):
         sent = pose_from_vector(got["target"])
-        if name == "place":  # the bin pose or its half-turned twin, whichever turns the tool less
+        if name == "place" and row.grasp["place_centred"]:  # the held object centred over the bin pose: the TCP at
+            # its height, with its approach, off its point by the grasp's offset from the object's centre
+            assert np.isclose(sent[2, 3], T_bin[2, 3], atol=1e-9) and np.allclose(sent[:3, 2], T_bin[:3, 2], atol=1e-9)
+            assert np.isclose(np.linalg.norm(sent[:2, 3] - T_bin[:2, 3]), row.grasp["place_offset_m"], atol=1e-4)
+        elif name == "place":  # the bin pose or its half-turned twin, whichever turns the tool less
             assert np.allclose(sent[:3, 3], T_bin[:3, 3], atol=1e-9) and np.allclose(sent[:3, 2], T_bin[:3, 2], atol=1e-9)
             assert abs(abs(sent[:3, 1] @ T_bin[:3, 1]) - 1.0) < 1e-9
         else:  # 2e-6: the row's grasp pose is rounded to 6 decimals

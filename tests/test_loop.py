@@ -369,15 +369,17 @@ def rz(deg: float) -> np.ndarray:
 
 
 @settings(max_examples=60, deadline=None)
-@given(cam_yaw=st.floats(-180, 180), cam_xy=st.tuples(st.floats(-0.1, 0.1), st.floats(-0.1, 0.1)),
+@given(cam_yaw=st.floats(-180, 180), cam_tilt=st.floats(-25, 25), cam_xy=st.tuples(st.floats(-0.1, 0.1), st.floats(-0.1, 0.1)),
        centre=st.tuples(st.floats(-0.15, 0.15), st.floats(-0.15, 0.15), st.floats(0.004, 0.04)),
        long_yaw=st.floats(-180, 180), along=st.floats(-0.09, 0.09), grasp_yaw=st.floats(-180, 180), tall=st.booleans())
 def test_release_pose_puts_the_held_objects_centre_on_the_place_point_with_its_long_side_along_x(
-        cam_yaw, cam_xy, centre, long_yaw, along, grasp_yaw, tall):
-    # a top-down camera 0.6 m above the table; an object whose centre and long side (base yaw) are known, its image
-    # box made by projecting them; a top-down grasp at the object's centre height, `along` metres down its long side
+        cam_yaw, cam_tilt, cam_xy, centre, long_yaw, along, grasp_yaw, tall):
+    # a camera 0.6 m above the table, tilted up to 25 degrees; an object whose centre and long side (base yaw) are
+    # known, its image box made by projecting them; a top-down grasp at the object's centre height, `along` metres
+    # down its long side
     intr = CameraIntrinsics(416, 416, 533.9, 533.9, 207.5, 207.5)
-    T_base_cam = pose(DOWN @ rz(cam_yaw), [cam_xy[0], cam_xy[1], 0.6])
+    ct, sn = np.cos(np.radians(cam_tilt)), np.sin(np.radians(cam_tilt))
+    T_base_cam = pose(DOWN @ rz(cam_yaw) @ np.array([[1, 0, 0], [0, ct, -sn], [0, sn, ct]]), [cam_xy[0], cam_xy[1], 0.6])
     c = np.array(centre)
     axis = rz(long_yaw)[:, 0]
     to_cam = np.linalg.inv(T_base_cam)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -124,7 +125,7 @@ def test_dry_run_of_one_attempt_on_a_simulated_frame(tmp_path):
     # the carry to the bin is planned and gated too. Centring the held object over the bin pose turns the wrist too
     # far for this cell's joint-step limit, so the gate refuses it and the TCP goes to the bin pose itself (or its twin)
     assert row.grasp["place_centred"] is False and row.grasp["place_offset_m"] == 0.0
-    assert row.grasp["place_refused"].startswith("place: refused move (joint_step limit)")
+    assert re.match(r"(carry_\d|place): refused move \(joint_step limit\)", row.grasp["place_refused"])
     assert any(np.allclose(T[:3, 3], cfg.T_base_bin[:3, 3]) and np.allclose(T[:3, 2], cfg.T_base_bin[:3, 2]) for T, _, _ in moves)
     assert row.moves["place"] is True
     assert np.allclose(moves[-1][0], observe)  # and back to observe

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stackgrasp.pipeline.frames import Pinhole, check_rigid, closing_direction_cam
+from stackgrasp.pipeline.frames import Pinhole, check_rigid
 from stackgrasp.robot.motion import rotation_angle
 
 __all__ = ["PickPoses", "carry_waypoints", "half_turned", "lift_pose", "nearest_twin", "object_frame", "pick_poses",
@@ -121,27 +121,39 @@ def nearest_twin(T: np.ndarray, *references: np.ndarray) -> tuple[np.ndarray, bo
 def object_frame(T_base_grasp: np.ndarray, T_base_cam: np.ndarray, box_px: np.ndarray, intr: Pinhole) -> np.ndarray:
     """``(4, 4)`` base-frame pose of the object a grasp holds, as its image box shows it.
 
-    Origin: the box centre ``(cx, cy)`` (pixels) seen at the grasp's depth (the grasp TCP's z in
-    the camera frame). z: the grasp's approach axis. x: the box's long side (``w`` at angle
-    ``theta`` degrees CCW in the image, or ``h`` at ``theta + 90`` when ``h > w``; ties: ``w``),
-    made perpendicular to z. y = z x x. When the long side runs along the approach (impossible
+    Origin: where the viewing ray of the box centre ``(cx, cy)`` (pixels) meets the plane through
+    the grasp's TCP perpendicular to its approach (so the hand holds the object's frame with no
+    offset along the approach, and a release pose keeps the place pose's height); a ray parallel
+    to that plane takes the box centre at the grasp's depth instead. z: the grasp's approach axis.
+    x: the box's long side (``w`` at angle ``theta`` degrees CCW in the image, or ``h`` at
+    ``theta + 90`` when ``h > w``; ties: ``w``), from the centre to the end of that side's half
+    length, both on the same plane, made perpendicular to z. y = z x x. When the long side runs along the approach (impossible
     for a camera looking along it), the grasp's own x is used.
     """
     Tg = check_rigid(T_base_grasp, "T_base_grasp")
     Tc = check_rigid(T_base_cam, "T_base_cam")
     cx, cy, w, h, theta = (float(v) for v in np.asarray(box_px, dtype=np.float64).reshape(5))
-    z_cam = float((np.linalg.inv(Tc) @ Tg)[2, 3])
-    centre_cam = np.array([(cx - intr.cx) / intr.fx * z_cam, (cy - intr.cy) / intr.fy * z_cam, z_cam, 1.0])
-    long_deg = theta if w >= h else theta + 90.0
-    axis = Tc[:3, :3] @ closing_direction_cam(np.array(long_deg), intr)
     z = Tg[:3, 2]
+    grasp_depth = float((np.linalg.inv(Tc) @ Tg)[2, 3])
+
+    def on_plane(u: float, v: float) -> np.ndarray:
+        ray = Tc[:3, :3] @ np.array([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, 1.0])  # base frame, unit camera depth
+        along = float(ray @ z)
+        if abs(along) > 1e-9 * float(np.linalg.norm(ray)):
+            return Tc[:3, 3] + float((Tg[:3, 3] - Tc[:3, 3]) @ z) / along * ray
+        return Tc[:3, 3] + grasp_depth * ray
+
+    centre = on_plane(cx, cy)
+    t = np.radians(theta if w >= h else theta + 90.0)  # the long side, image angle CCW (y down)
+    reach = max(w, h) / 2
+    axis = on_plane(cx + reach * np.cos(t), cy - reach * np.sin(t)) - centre  # its half length on that plane
     x = axis - (axis @ z) * z
     if np.linalg.norm(x) < 1e-6:
         x = Tg[:3, 0]
     x = x / np.linalg.norm(x)
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2] = x, np.cross(z, x), z
-    T[:3, 3] = (Tc @ centre_cam)[:3]
+    T[:3, 3] = centre
     return T
 
 
