@@ -12,8 +12,8 @@ approach axis (the third column of the rotation) and ``t`` the grasp position:
 * carry: from the lift pose straight up to ``carry_height`` (when it is lower), then across at
   that height to above the place pose, in the place pose's orientation (:func:`carry_waypoints`);
 * place: the cell's place pose above the bin. With the held object's frame known
-  (:func:`object_frame`: the target box's centre at the grasp's depth, x along its long side,
-  z the grasp's approach), the place pose is where that frame goes (:func:`release_pose`): the
+  (:func:`object_frame`: the target box's centre on the plane through the TCP across the
+  approach, x along its long side, z the grasp's approach), the place pose is where that frame goes (:func:`release_pose`): the
   object's centre over the place point, its long side along the place pose's x, the hand
   holding it as it held it at the grasp. The TCP then ends up off the place point by the
   grasp's offset from the object's centre (at most ``max_offset``: beyond it the object lands
@@ -110,12 +110,16 @@ def nearest_twin(T: np.ndarray, *references: np.ndarray) -> tuple[np.ndarray, bo
     an object the same way, so the loop takes the twin that turns the tool less.
     """
     P = np.array(T, dtype=np.float64)
-    Q = half_turned(P)
+    return _turns_less(P, half_turned(P), references)
+
+
+def _turns_less(A: np.ndarray, B: np.ndarray, references: tuple[np.ndarray, ...]) -> tuple[np.ndarray, bool]:
+    """``(B, True)`` when ``B``'s largest rotation angle to the ``references`` is smaller than ``A``'s, else ``(A, False)``."""
 
     def worst(X: np.ndarray) -> float:
         return max((rotation_angle(np.asarray(r, dtype=np.float64)[:3, :3], X[:3, :3]) for r in references), default=0.0)
 
-    return (Q, True) if worst(Q) < worst(P) - 1e-9 else (P, False)
+    return (B, True) if worst(B) < worst(A) - 1e-9 else (A, False)
 
 
 def object_frame(T_base_grasp: np.ndarray, T_base_cam: np.ndarray, box_px: np.ndarray, intr: Pinhole) -> np.ndarray:
@@ -170,11 +174,7 @@ def release_pose(place_pose: np.ndarray, T_base_grasp: np.ndarray, T_base_object
     P = check_rigid(place_pose, "place_pose")
     X = np.linalg.inv(check_rigid(T_base_object, "T_base_object")) @ check_rigid(T_base_grasp, "T_base_grasp")
 
-    def worst(T: np.ndarray) -> float:
-        return max((rotation_angle(np.asarray(r, dtype=np.float64)[:3, :3], T[:3, :3]) for r in references), default=0.0)
-
-    A, B = P @ X, half_turned(P) @ X
-    T, turned = (B, True) if worst(B) < worst(A) - 1e-9 else (A, False)
+    T, turned = _turns_less(P @ X, half_turned(P) @ X, references)
     d = T[:3, 3] - P[:3, 3]
     d_perp = d - (d @ P[:3, 2]) * P[:3, 2]
     n = float(np.linalg.norm(d_perp))

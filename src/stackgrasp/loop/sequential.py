@@ -392,7 +392,8 @@ def _release(ctx: _Ctx, obs: _Observation, T_grasp: np.ndarray) -> tuple[np.ndar
     T_obj = object_frame(T_grasp, obs.T_base_cam, box, obs.frame.intrinsics)
     T, _ = release_pose(ctx.place_pose, T_grasp, T_obj, ctx.cfg.max_place_offset, *refs)
     contains = getattr(getattr(ctx.arm, "limits", None), "contains", None)
-    if callable(contains) and not all(contains(P) for P in (T, *carry_waypoints(T, T, ctx.cfg.carry_height))):
+    above = lift_pose(T, max(0.0, ctx.cfg.carry_height - T[2, 3]))  # where the carry arrives over it
+    if callable(contains) and not (contains(T) and contains(above)):
         return plain, plain
     return T, plain
 
