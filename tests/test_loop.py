@@ -686,6 +686,9 @@ def test_loop_config_validation():
         LoopConfig(max_attempts=0)
     with pytest.raises(StackgraspError, match="lift_height"):
         LoopConfig(lift_height=0)
+    for bad in (-0.01, float("nan")):
+        with pytest.raises(StackgraspError, match=r"LoopConfig.max_place_offset: must be >= 0"):
+            LoopConfig(max_place_offset=bad)
 
 
 def test_annotate_and_contact_sheet():
