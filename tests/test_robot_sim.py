@@ -489,6 +489,27 @@ def test_the_bin_holds_the_catalogues_longest_object_and_stays_out_of_the_camera
     assert b.centre[0] - b.inner_size[0] / 2 - b.wall_thickness > half_view  # the walls start beyond what the camera sees
 
 
+def test_no_grasp_at_the_edge_of_the_view_brings_the_gripper_against_the_bin():
+    """The gripper, wide open, at a top-down grasp on the table at the view's +x edge (the side of
+    the bin), at every turn about its approach and every height from the table to the pre-grasp:
+    its links' boxes stay clear of the bin's (PyBullet AABBs)."""
+    cfg = SimCellConfig()
+    K = cfg.render.intrinsics
+    edge_x = (K.width - K.cx) / K.fx * cfg.render.camera_height  # the view's +x edge on the table
+    with SimCell.from_pile(1, 0, STILL) as cell:
+        g, cid = cell.sim_gripper, cell.world.client
+        bin_lo, _ = pb.getAABB(cell.bin_body, -1, physicsClientId=cid)
+        reach = 0.0
+        for yaw in np.radians(np.arange(0, 180, 15)):
+            for z in (0.002, 0.03, 0.08):
+                for y in (-0.1, 0.0, 0.1):
+                    cell.raw_arm.teleport(_top_down((edge_x, y, z), float(yaw)), g.config.max_opening)
+                    hi_x = max(pb.getAABB(g.body, link, physicsClientId=cid)[1][0] for link in range(-1, pb.getNumJoints(g.body, physicsClientId=cid)))
+                    reach = max(reach, hi_x)
+        assert reach > edge_x + 0.06  # the palm's half length along the closing direction: the check has teeth
+        assert reach < bin_lo[0]
+
+
 def test_frame_boxes_are_the_truths_boxes_without_the_top_layer_test():
     with SimCell.from_pile(4, 1, STILL) as cell:
         cell.camera.capture()

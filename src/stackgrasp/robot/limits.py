@@ -66,7 +66,7 @@ class MotionLimits:
         workspace_min, workspace_max: corners (metres, base frame) of the box the TCP target
             must lie in. The defaults cover the simulated cell: the table's workspace
             (+-0.19 m) with room for the pre-grasp and observation poses, the bin
-            centred at x = 0.42 m (TCP within 0.12 m of its centre when the held object
+            centred at x = 0.50 m (TCP within 0.12 m of its centre when the held object
             is centred over it), and nothing below the table top (z = 0).
         max_speed: highest TCP speed (m/s) a move may ask for (UR5: about 1 m/s).
         max_acceleration: highest TCP acceleration (m/s^2).
@@ -77,7 +77,7 @@ class MotionLimits:
     """
 
     workspace_min: tuple[float, float, float] = (-0.30, -0.30, 0.0)
-    workspace_max: tuple[float, float, float] = (0.56, 0.30, 0.75)
+    workspace_max: tuple[float, float, float] = (0.64, 0.30, 0.75)
     max_speed: float = 1.0
     max_acceleration: float = 3.0
     max_tilt_deg: float = 60.0

@@ -218,13 +218,16 @@ class BinConfig:
     ``centre`` (x, y) metres; ``inner_size`` (x, y) inside dimensions; walls ``wall_height``
     above the table and ``wall_thickness`` thick; a floor plate ``floor_thickness`` thick. The
     default, 0.34 x 0.26 m inside, holds the catalogue's longest object (the kitchen knife,
-    0.263 m) lying along x with room to spare; its walls start at x = 0.24 m, just outside what
-    the observation camera sees at the table (+-0.234 m). An object is in the bin when its
+    0.263 m) lying along x with room to spare; its walls start at x = 0.32 m: beyond what the
+    observation camera sees at the table (+-0.234 m) by more than the palm's reach (0.068 m from
+    the TCP, 0.13 x 0.04 m) and its lean at the cell's 6 degree approach, so no grasp on anything
+    in view brings the gripper against a wall (with the walls at 0.24 m, one grasp in ten near
+    the view's +x edge was stopped by a wall on its descent). An object is in the bin when its
     centre lies inside the inner footprint and its lowest point at least ``inside_depth`` below
     the rim: resting inside, standing or lying, and not bridging the walls.
     """
 
-    centre: tuple[float, float] = (0.42, 0.0)
+    centre: tuple[float, float] = (0.50, 0.0)
     inner_size: tuple[float, float] = (0.34, 0.26)
     wall_height: float = 0.08
     wall_thickness: float = 0.01
