@@ -203,10 +203,47 @@ def test_clear_never_moves_to_a_covered_detection():
 
     for boxes, expected, order in ((np.stack([UNDER, OVER]), 1, [1]), (np.stack([UNDER, OVER, apart]), 2, [1, 2])):
         dets = {"boxes": boxes, "scores": np.linspace(0.9, 0.7, len(boxes)).astype(np.float32), "labels": np.zeros(len(boxes), np.int64)}
-        pipe = GraspPipeline(None, _StubStage2(), PipelineConfig(target_choice="clear", target_candidates=3), class_names=["bar"])
+        pipe = GraspPipeline(None, _StubStage2(), PipelineConfig(target_choice="clear", target_candidates=3, clear_min_score_ratio=0.0),
+                             class_names=["bar"])
         pipe.detect = lambda image, dets=dets: dets
         pipe._on_target = on_target
         tried.clear()
         res = pipe(rgb, d, cam, T)
         # UNDER (0) is covered: never tried while OVER (1) or the apart box (2) is not
         assert (res.target, tried) == (expected, order)
+
+
+@pytest.mark.parametrize("second_score, ratio, target, tried", [
+    (0.73, 0.9, 2, [1, 2]),  # 0.73 >= 0.9 * 0.8: a candidate, and its grasp is clear
+    (0.71, 0.9, 1, [1]),  # below: the first target stays, its colliding grasps and all
+    (0.71, 0.0, 2, [1, 2]),
+    (0.71, 0.88, 2, [1, 2]),
+])
+def test_clear_moves_only_to_a_detection_scoring_near_the_first(second_score, ratio, target, tried):
+    """``clear_min_score_ratio``: the first target (OVER, 0.8: UNDER is covered) is left for the apart
+    box, whose best grasp is clear, only when that one scores at least the ratio times 0.8."""
+    from types import SimpleNamespace
+
+    d = _crossed()
+    rgb = np.zeros((200, 200, 3), np.uint8)
+    cam = SimpleNamespace(fx=500.0, fy=500.0, cx=100.0, cy=100.0, width=200, height=200)
+    T = np.array([[1.0, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 0.6], [0, 0, 0, 1]])
+    seen = []
+
+    def on_target(rgb, depth, intr, T, det, k, times):
+        seen.append(k)
+        return [SimpleNamespace(collision=k != 2)], None, {}, {}, k
+
+    dets = {"boxes": np.stack([UNDER, OVER, np.array([40.0, 170.0, 40.0, 20.0, 0.0])]),
+            "scores": np.array([0.9, 0.8, second_score], np.float32), "labels": np.zeros(3, np.int64)}
+    pipe = GraspPipeline(None, _StubStage2(), PipelineConfig(target_choice="clear", clear_min_score_ratio=ratio), class_names=["bar"])
+    pipe.detect = lambda image: dets
+    pipe._on_target = on_target
+    res = pipe(rgb, d, cam, T)
+    assert (res.target, seen) == (target, tried)
+
+
+@pytest.mark.parametrize("ratio", [-0.1, 1.01, float("nan")])
+def test_clear_min_score_ratio_outside_0_1_is_a_named_error(ratio):
+    with pytest.raises(StackgraspError, match="clear_min_score_ratio"):
+        PipelineConfig(clear_min_score_ratio=ratio).validate()

@@ -434,18 +434,19 @@ def _two_targets(second_rect: np.ndarray, **cfg) -> GraspPipeline:
     return GraspPipeline(None, stub, c, class_names=["bar", "other"])
 
 
-@pytest.mark.parametrize("choice, candidates, second, target, tried", [
-    ("score", 3, "clear", 0, 1),  # the paper's: the best-scored detection, whatever its grasps
-    ("clear", 3, "clear", 1, 2),  # its only grasp collides: the next detection, whose grasp is clear
-    ("clear", 1, "clear", 0, 1),  # may try one detection only
-    ("clear", 3, "blocked", 0, 2),  # nothing clear anywhere: the best-scored detection stays the target
+@pytest.mark.parametrize("choice, candidates, second, target, tried, ratio", [
+    ("score", 3, "clear", 0, 1, 0.0),  # the paper's: the best-scored detection, whatever its grasps
+    ("clear", 3, "clear", 1, 2, 0.0),  # its only grasp collides: the next detection, whose grasp is clear
+    ("clear", 1, "clear", 0, 1, 0.0),  # may try one detection only
+    ("clear", 3, "blocked", 0, 2, 0.0),  # nothing clear anywhere: the best-scored detection stays the target
+    ("clear", 3, "clear", 0, 1, 0.5),  # the next one scores 0.4, under half the first's 0.9: not a candidate
 ])
-def test_clear_target_choice(choice, candidates, second, target, tried):
+def test_clear_target_choice(choice, candidates, second, target, tried, ratio):
     rgb, depth = _scene()
     second_rect = np.array([30.0, 30.0, 20.0, 8.0, 90.0])
     if second == "blocked":
         depth[12:20, 24:37] = 0.50  # a block under one finger of the second detection's grasp
-    pipe = _two_targets(second_rect, target_choice=choice, target_candidates=candidates)
+    pipe = _two_targets(second_rect, target_choice=choice, target_candidates=candidates, clear_min_score_ratio=ratio)
     res = pipe(rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
     assert res.target == target and res.counts["targets_tried"] == tried
     assert len(pipe.grasp_model.inputs) == tried  # stage 2 ran once per detection tried

@@ -26,6 +26,11 @@ class PipelineConfig:
             best-scored of the first ``target_candidates`` whose best grasp is free of
             collisions, else the best-scored: :mod:`~stackgrasp.pipeline.pipeline`).
         target_candidates: how many detections ``clear`` may run stage 2 on.
+        clear_min_score_ratio: ``clear`` moves from the first target only to a detection scoring
+            at least this fraction of the first target's score (0: any of the candidates). 0.9:
+            on the first frames of bench sim's 840 piles of seeds 0, 1 and 2 (models + TTA), the
+            moves scoring below it left a top-layer object of its class for another object 17
+            times and the other way once; those above it, 0 times and 6 times.
         cover_rise_m, cover_min_area_m2: a detection is *covered* when, where its box overlaps
             another detection's, the depth image shows at least ``cover_min_area_m2`` of that one's
             surface more than ``cover_rise_m`` above its own top (:mod:`~stackgrasp.pipeline.occlusion`);
@@ -79,6 +84,7 @@ class PipelineConfig:
     collision_aware: str = "off"
     target_choice: str = "score"
     target_candidates: int = 3
+    clear_min_score_ratio: float = 0.9
     cover_rise_m: float | None = 0.008
     cover_min_area_m2: float = 50e-6
     avoid_iou: float = 0.5
@@ -122,6 +128,8 @@ class PipelineConfig:
             raise StackgraspError(f"target_choice must be one of {', '.join(TARGET_CHOICES)}, got {self.target_choice!r}")
         if isinstance(self.target_candidates, bool) or not isinstance(self.target_candidates, int) or self.target_candidates < 1:
             raise StackgraspError(f"target_candidates must be a whole number >= 1, got {self.target_candidates!r}")
+        if not 0.0 <= self.clear_min_score_ratio <= 1.0:
+            raise StackgraspError(f"clear_min_score_ratio must be in [0, 1], got {self.clear_min_score_ratio}")
         if self.cover_rise_m is not None and not self.cover_rise_m >= 0:
             raise StackgraspError(f"cover_rise_m must be >= 0 (or None), got {self.cover_rise_m}")
         if not self.cover_min_area_m2 > 0:

@@ -9,7 +9,9 @@ Steps (the paper's Algorithm 1 up to the robot motion, DESIGN.md 8):
    ``target_choice='clear'`` (collision-aware target choice) steps 2-4 run on the detections in
    score order, at most ``target_candidates`` of them, and the target is the first whose best
    grasp is free of collisions (:mod:`~stackgrasp.pipeline.collision`); when none is, the first
-   detection stays the target. Tie-break: score order (the detector's own for equal scores).
+   detection stays the target. Only detections scoring at least ``clear_min_score_ratio`` times
+   the first one's are candidates besides it (a clear grasp on a less certain object is not
+   worth the risk that it is not the top one). Tie-break: score order (the detector's own for equal scores).
    With ``cover_rise_m`` set, detections that the depth image shows covered by another
    detection (:mod:`~stackgrasp.pipeline.occlusion`) are not tried while an uncovered one is
    (``counts['covered']``); when all tested are covered, they are tried in score order. The
@@ -362,7 +364,8 @@ class GraspPipeline:
             times["stage1"] += time.perf_counter() - t
             order = [k for k in _order(avoided, cov) if not cov[k]] or order  # covered ones only when all are
         first = None
-        for k in order[:tries]:
+        floor = cfg.clear_min_score_ratio * float(det["scores"][order[0]])
+        for k in [k for i, k in enumerate(order[:tries]) if i == 0 or float(det["scores"][k]) >= floor]:
             trial = self._on_target(rgb, depth, intrinsics, T, det, k, times)
             counts["targets_tried"] += 1
             first = first or trial
