@@ -274,11 +274,6 @@ def test_collision_order_modes_are_stable():
     assert collision_order(c, "off").tolist() == [0, 1, 2, 3, 4]
     assert collision_order(c, "reject").tolist() == [1, 3, 4]
     assert collision_order(c, "rank").tolist() == [1, 3, 4, 0, 2]
-    # colliding ones by the depth of their collision, the shallowest first; clear ones keep their order
-    clearance = np.array([-0.02, 0.01, -0.003, -0.5, 0.0])
-    assert collision_order(c, "rank", clearance).tolist() == [1, 3, 4, 2, 0]
-    assert collision_order(c, "rank", np.array([-0.02, 0.0, -0.02, 0.0, 0.0])).tolist() == [1, 3, 4, 0, 2]  # tie: input order
-    assert collision_order(c, "reject", clearance).tolist() == [1, 3, 4]
     with pytest.raises(ValueError):
         collision_order(c, "on")
 

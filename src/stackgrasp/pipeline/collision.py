@@ -193,15 +193,8 @@ def sweep_clearance(
     return lowest - z
 
 
-def collision_order(collision: np.ndarray, mode: str, clearance: np.ndarray | None = None) -> np.ndarray:
-    """Indices of the grasps to keep, in order, for ``collision`` ``(k,)`` bool (input best first) and ``mode``.
-
-    ``rank``: the clear grasps in input order, then the colliding ones, the least deep collision first
-    (``clearance`` ``(k,)`` metres, highest first; input order on ties and without ``clearance``). In
-    five ``bench sim`` runs (models + TTA, seeds 0-2; 7174 executed grasps) the clear ones succeeded
-    94 % of the time, those with a clearance between -3 and 0 mm 88 %, -10 to -3 mm 82 %, -20 to
-    -10 mm 74 % and below -20 mm 70 % (a finger coming down on something 2 cm higher stops the descent).
-    """
+def collision_order(collision: np.ndarray, mode: str) -> np.ndarray:
+    """Indices of the grasps to keep, in order, for ``collision`` ``(k,)`` bool (input best first) and ``mode``."""
     c = np.asarray(collision, dtype=bool).reshape(-1)
     idx = np.arange(len(c))
     if mode == "off":
@@ -209,13 +202,7 @@ def collision_order(collision: np.ndarray, mode: str, clearance: np.ndarray | No
     if mode == "reject":
         return idx[~c]
     if mode == "rank":
-        hit = idx[c]
-        if clearance is not None:
-            cl = np.asarray(clearance, dtype=np.float64).reshape(-1)
-            if len(cl) != len(c):
-                raise ValueError(f"collision_order: {len(c)} collision flags but {len(cl)} clearances")
-            hit = hit[np.argsort(-np.nan_to_num(cl[hit], nan=-np.inf), kind="stable")]
-        return np.concatenate([idx[~c], hit])
+        return np.concatenate([idx[~c], idx[c]])
     raise ValueError(f"collision_aware must be one of {', '.join(COLLISION_MODES)}, got {mode!r}")
 
 

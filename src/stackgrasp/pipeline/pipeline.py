@@ -309,7 +309,7 @@ class GraspPipeline:
             sweep = sweep_clearance(depth, r, z, opening, intr, target_box, cfg.finger_width_m, cfg.target_dilation)
             clearance = np.where(np.isfinite(sweep) & ~(clearance <= sweep), sweep, clearance)
         collision = np.isfinite(clearance) & (clearance < -cfg.collision_tolerance_m)
-        order = collision_order(collision, cfg.collision_aware, clearance)
+        order = collision_order(collision, cfg.collision_aware)
         counts["collisions"] = int(collision.sum())
         counts["rejected"] = len(r) - len(order)
         if cfg.max_grasps:
