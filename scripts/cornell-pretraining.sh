@@ -25,7 +25,7 @@ CORNELL=${CORNELL:-../shared/data/cornell-rgd-224}
 STEP=${STEP:-all}
 run() { [ "$STEP" = all ] || [ "$STEP" = "$1" ]; }
 
-if run sim && [ ! -f data/sim-grasp/dataset.json ]; then
+if run sim; then  # resumes: finished scenes are skipped (dataset.json is written first, so it says nothing about them)
   stackgrasp data simulate --out data/sim-grasp --scenes 600 --grasps --workers "$WORKERS" --seed 0
 fi
 if run views; then
