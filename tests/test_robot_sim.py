@@ -489,6 +489,24 @@ def test_the_bin_holds_the_catalogues_longest_object_and_stays_out_of_the_camera
     assert b.centre[0] - b.inner_size[0] / 2 - b.wall_thickness > half_view  # the walls start beyond what the camera sees
 
 
+@pytest.mark.parametrize("field, value, match", [
+    ("inner_size", (0.3, 0.0), "inner_size: both sides"),
+    ("inner_size", (0.3,), "inner_size: expected"),
+    ("centre", (0.5, float("nan")), "centre: expected a finite number"),
+    ("wall_height", -0.01, "wall_height: must be > 0"),
+    ("wall_thickness", "thick", "wall_thickness: expected a finite number"),
+    ("place_clearance", -0.1, "place_clearance: must be >= 0"),
+    ("floor_thickness", 0.08, "floor_thickness .* must be below wall_height"),
+    ("inside_depth", 0.079, "inside_depth .* at most the bin's depth inside"),
+])
+def test_bin_config_refuses_a_bin_it_cannot_build_with_a_named_error(field, value, match):
+    from stackgrasp.robot.sim import BinConfig
+
+    with pytest.raises(StackgraspError, match=match):
+        BinConfig(**{field: value})
+    BinConfig(inside_depth=0.075)  # the whole depth inside: allowed
+
+
 def test_no_grasp_at_the_edge_of_the_view_brings_the_gripper_against_the_bin():
     """The gripper, wide open, at a top-down grasp on the table at the view's +x edge (the side of
     the bin), at every turn about its approach and every height from the table to the pre-grasp:

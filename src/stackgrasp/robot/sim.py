@@ -220,9 +220,9 @@ class BinConfig:
     default, 0.34 x 0.26 m inside, holds the catalogue's longest object (the kitchen knife,
     0.263 m) lying along x with room to spare; its walls start at x = 0.32 m: beyond what the
     observation camera sees at the table (+-0.234 m) by more than the palm's reach (0.068 m from
-    the TCP, 0.13 x 0.04 m) and its lean at the cell's 6 degree approach, so no grasp on anything
-    in view brings the gripper against a wall (with the walls at 0.24 m, one grasp in ten near
-    the view's +x edge was stopped by a wall on its descent). An object is in the bin when its
+    the TCP, 0.13 x 0.04 m), so no top-down grasp on anything in view brings the gripper against a
+    wall (with the walls at 0.24 m, 58 of 129 grasps beyond x = 0.15 m in three Table 5 runs were
+    stopped on their descent). An object is in the bin when its
     centre lies inside the inner footprint and its lowest point at least ``inside_depth`` below
     the rim: resting inside, standing or lying, and not bridging the walls.
     """
@@ -236,6 +236,32 @@ class BinConfig:
     """TCP height above the rim at :attr:`SimCell.place_pose`."""
     inside_depth: float = 0.02
     """How far below the rim (m) an object's lowest point must be to count as in the bin."""
+
+    def __post_init__(self) -> None:
+        def number(v: object, name: str) -> float:
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(float(v)):
+                raise StackgraspError(f"BinConfig.{name}: expected a finite number (metres), got {v!r}")
+            return float(v)
+
+        for name in ("centre", "inner_size"):
+            v = getattr(self, name)
+            if not isinstance(v, (tuple, list)) or len(v) != 2:
+                raise StackgraspError(f"BinConfig.{name}: expected (x, y) metres, got {v!r}")
+            for c in v:
+                number(c, name)
+        if not min(self.inner_size) > 0:
+            raise StackgraspError(f"BinConfig.inner_size: both sides must be > 0 m, got {tuple(self.inner_size)}")
+        for name in ("wall_height", "wall_thickness"):
+            if not number(getattr(self, name), name) > 0:
+                raise StackgraspError(f"BinConfig.{name}: must be > 0 m, got {getattr(self, name)}")
+        for name in ("floor_thickness", "place_clearance", "inside_depth"):
+            if not number(getattr(self, name), name) >= 0:
+                raise StackgraspError(f"BinConfig.{name}: must be >= 0 m, got {getattr(self, name)}")
+        if not self.floor_thickness < self.wall_height:
+            raise StackgraspError(f"BinConfig.floor_thickness ({self.floor_thickness} m) must be below wall_height ({self.wall_height} m)")
+        if not self.inside_depth <= self.wall_height - self.floor_thickness:
+            raise StackgraspError(f"BinConfig.inside_depth ({self.inside_depth} m) must be at most the bin's depth inside, "
+                                  f"wall_height - floor_thickness = {self.wall_height - self.floor_thickness:.3f} m")
 
 
 @dataclass(frozen=True)
