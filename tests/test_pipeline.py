@@ -22,7 +22,7 @@ from stackgrasp.data.transforms import transform_grasps
 from stackgrasp.errors import StackgraspError
 from stackgrasp.models.grasp.detector import GraspModelConfig
 from stackgrasp.pipeline import GraspPipeline, PipelineConfig, check_rigid
-from stackgrasp.pipeline.collision import collision_order, finger_zones, zone_clearance
+from stackgrasp.pipeline.collision import collision_order, finger_zones, raised_depths, zone_clearance
 from stackgrasp.pipeline.depth import grasp_depths, points_in_rbox
 from stackgrasp.pipeline.frames import grasp_poses, metres_per_pixel
 from stackgrasp.simulation.camera import CameraIntrinsics
@@ -276,6 +276,39 @@ def test_collision_order_modes_are_stable():
     assert collision_order(c, "rank").tolist() == [1, 3, 4, 0, 2]
     with pytest.raises(ValueError):
         collision_order(c, "on")
+    up = np.array([False, True, False, False, True])  # raised (cleared) grasps go after the clear ones
+    assert collision_order(c, "rank", up).tolist() == [3, 1, 4, 0, 2]
+    assert collision_order(c, "reject", up).tolist() == [3, 1, 4]
+    assert collision_order(c, "off", up).tolist() == [0, 1, 2, 3, 4]
+
+
+def test_raised_depths_by_hand():
+    # TCP at 0.595 m (5 mm above the table), the target's top at 0.57 (bite 25 mm): a neighbour 1.5 cm high
+    # (0.585) under a finger gives clearance -0.010; raised to 2 mm above it, 0.583, the bite is 13 mm,
+    # at least max(10 mm, half of 25 mm)
+    z, top = np.full(6, 0.595), np.full(6, 0.57)
+    c = np.array([-0.010, -0.0121, 0.005, -0.0004, np.nan, -0.010])
+    top[5] = np.nan
+    z_up, up = raised_depths(z, c, top, tolerance_m=0.0005, min_bite_m=0.01, min_bite_fraction=0.5, margin_m=0.002)
+    assert up.tolist() == [True, False, False, False, False, False]  # too little bite left / clear / within tolerance / unknown
+    assert z_up[0] == pytest.approx(0.583) and np.array_equal(z_up[1:], z[1:])
+    # the absolute floor: a 13 mm bite with min_bite 14 mm stays put
+    assert not raised_depths(z[:1], c[:1], top[:1], min_bite_m=0.014)[1][0]
+    with pytest.raises(ValueError, match="same length"):
+        raised_depths(z, c[:2], top)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.3, 0.8), st.floats(-0.05, 0.05), st.floats(0.001, 0.06), st.floats(0.0, 0.03), st.floats(0.0, 1.0))
+def test_a_raised_grasp_is_clear_of_what_stopped_it_and_keeps_its_bite(z, c, bite, min_bite, frac):
+    top = z - bite
+    z_up, up = raised_depths(np.array([z]), np.array([c]), np.array([top]), 0.0005, min_bite, frac, 0.002)
+    if up[0]:
+        assert c < -0.0005 and z_up[0] < z
+        assert (z + c) - z_up[0] == pytest.approx(0.002)  # 2 mm above the highest point in the zones
+        assert z_up[0] - top >= max(min_bite, frac * bite) - 1e-12
+    else:
+        assert z_up[0] == z
 
 
 # --------------------------------------------------------------------------------------
@@ -362,6 +395,36 @@ def test_collision_aware_rank_and_reject_and_max_grasps():
     assert [g.score for g in rejected.grasps] == pytest.approx([0.7, 0.6]) and rejected.counts["rejected"] == 1
     one = _pipeline(IMAGE_RECTS, SCORES, max_grasps=1)[0](rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
     assert len(one.grasps) == 1
+
+
+def test_a_collision_with_something_lower_than_the_target_is_raised_clear():
+    rgb, depth = _scene()
+    depth[122:133, 80:121] = 0.585  # the neighbour under the first grasp's finger now 1.5 cm high, the bar 3 cm
+    rank = _pipeline(IMAGE_RECTS, SCORES, collision_aware="rank")[0](rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
+    assert [g.score for g in rank.grasps] == pytest.approx([0.7, 0.6, 0.9])  # clear at their own depth first
+    g = rank.grasps[2]
+    assert g.depth_rule == "corners-raised" and not g.collision and rank.counts["raised"] == 1
+    assert g.depth_m == pytest.approx(0.585 - 0.002, abs=1e-6)  # 2 mm (min_clearance_m) above the neighbour
+    assert g.clearance_m == pytest.approx(0.002, abs=1e-6)
+    np.testing.assert_allclose(g.T_base_grasp[:3, 3], T_TOP_DOWN[:3, :3] @ g.T_cam_grasp[:3, 3] + T_TOP_DOWN[:3, 3])
+    assert g.T_base_grasp[2, 3] == pytest.approx(0.6 - 0.583, abs=1e-6)  # 17 mm above the table, 13 mm below the bar's top
+    # off only reports; raise_min_bite_m=None never raises
+    off = _pipeline(IMAGE_RECTS, SCORES)[0](rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
+    assert off.grasps[0].collision and off.grasps[0].depth_rule == "corners" and "raised" not in off.counts
+    never = _pipeline(IMAGE_RECTS, SCORES, collision_aware="rank", raise_min_bite_m=None)[0](rgb, depth, CAM, T_TOP_DOWN,
+                                                                                               detections=DETECTIONS)
+    assert never.grasps[2].collision and never.grasps[2].depth_m == pytest.approx(0.595)
+    # a neighbour as high as the bar leaves no bite above it: the grasp stays colliding
+    depth[122:133, 80:121] = 0.571
+    high = _pipeline(IMAGE_RECTS, SCORES, collision_aware="rank")[0](rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
+    assert high.grasps[2].collision and high.counts.get("raised", 0) == 0
+
+
+@pytest.mark.parametrize("field, value", [("raise_min_bite_m", -0.001), ("raise_min_bite_m", float("nan")),
+                                          ("raise_min_bite_fraction", 1.5), ("raise_min_bite_fraction", -0.1)])
+def test_raise_settings_out_of_range_are_named_errors(field, value):
+    with pytest.raises(StackgraspError, match=field):
+        PipelineConfig(**{field: value}).validate()
 
 
 def test_a_palm_collision_is_a_collision_and_its_clearance_is_the_grasps():

@@ -35,9 +35,22 @@ its opening, at the same TCP depth; otherwise (the object is wider than the stro
 not on it, or the line leaves the image) it is left as it is. Positions without depth count as
 lower than the fingertips.
 
+Raise. A collision is often with something lower than the target's top: a neighbour beside it,
+or the object it lies on, under a finger's landing zone. Moving the TCP up along the approach by
+``-clearance`` plus a margin clears the zones, the palm and the sweep alike (each clearance is a
+depth minus the fingertips' or the palm's height, both of which move with ``Z``), and the
+fingers still close on the target when enough of it stays between them. With the collision-aware
+choice on (``reject`` or ``rank``) and ``raise_min_bite_m`` set, a colliding grasp is raised
+to ``Z' = Z + clearance - margin`` when the fingertips there stay at least
+``max(raise_min_bite_m, raise_min_bite_fraction * (Z - top))`` below the target's top inside
+the rectangle (:func:`raised_depths`); its clearance is then computed again at ``Z'`` (the
+zones' pixel sizes change with the depth) and the raise kept only if the grasp is clear there.
+A raised grasp's ``depth_rule`` ends in ``-raised``.
+
 Modes (``collision_aware``): ``off`` reports clearance and collision and keeps the order;
 ``reject`` drops colliding grasps; ``rank`` moves them after the clear ones, keeping the order
-(by score) within each group.
+(by score) within each group. Raised grasps come after those clear at their own depth (a deeper
+grasp holds more of the object) and before the colliding ones.
 """
 
 from __future__ import annotations
@@ -47,8 +60,8 @@ import numpy as np
 from stackgrasp.pipeline.depth import sample_depth
 from stackgrasp.pipeline.frames import Pinhole, metres_per_pixel
 
-__all__ = ["COLLISION_MODES", "centre_in_stroke", "collision_order", "finger_zones", "palm_clearance", "sweep_clearance",
-           "zone_clearance"]
+__all__ = ["COLLISION_MODES", "centre_in_stroke", "collision_order", "finger_zones", "palm_clearance", "raised_depths",
+           "sweep_clearance", "zone_clearance"]
 
 COLLISION_MODES = ("off", "reject", "rank")
 FOOTPRINT_STEP_PX = 2.0
@@ -193,17 +206,53 @@ def sweep_clearance(
     return lowest - z
 
 
-def collision_order(collision: np.ndarray, mode: str) -> np.ndarray:
-    """Indices of the grasps to keep, in order, for ``collision`` ``(k,)`` bool (input best first) and ``mode``."""
+def collision_order(collision: np.ndarray, mode: str, raised: np.ndarray | None = None) -> np.ndarray:
+    """Indices of the grasps to keep, in order, for ``collision`` ``(k,)`` bool (input best first) and ``mode``.
+
+    ``raised`` ``(k,)`` bool: grasps cleared by the raise (rule "Raise"); they come after the
+    grasps that were clear at their own depth and before the colliding ones (``rank``), score
+    order kept within each group.
+    """
     c = np.asarray(collision, dtype=bool).reshape(-1)
     idx = np.arange(len(c))
+    up = np.zeros(len(c), bool) if raised is None else np.asarray(raised, dtype=bool).reshape(-1) & ~c
     if mode == "off":
         return idx
     if mode == "reject":
-        return idx[~c]
+        return np.concatenate([idx[~c & ~up], idx[up]])
     if mode == "rank":
-        return np.concatenate([idx[~c], idx[c]])
+        return np.concatenate([idx[~c & ~up], idx[up], idx[c]])
     raise ValueError(f"collision_aware must be one of {', '.join(COLLISION_MODES)}, got {mode!r}")
+
+
+def raised_depths(
+    z: np.ndarray, clearance: np.ndarray, top: np.ndarray, tolerance_m: float = 0.0005, min_bite_m: float = 0.01,
+    min_bite_fraction: float = 0.5, margin_m: float = 0.002,
+) -> tuple[np.ndarray, np.ndarray]:
+    """TCP depths of colliding grasps raised until clear (module rule "Raise"), where the bite allows.
+
+    Args:
+        z: ``(k,)`` TCP (fingertip) depths along the optical axis (metres; larger is lower).
+        clearance: ``(k,)`` the grasps' clearance at ``z`` (metres; NaN = unknown, never raised).
+        top: ``(k,)`` depth of the target's top inside each rectangle (metres; NaN: never raised).
+        tolerance_m: only grasps with ``clearance < -tolerance_m`` (collisions) are raised.
+        min_bite_m, min_bite_fraction: the raised fingertips stay at least
+            ``max(min_bite_m, min_bite_fraction * (z - top))`` below the top.
+        margin_m: the raised fingertips stop this far above the highest point that stopped them.
+
+    Returns:
+        ``z_raised`` ``(k,)`` (``z`` where not raised) and ``raised`` ``(k,)`` bool.
+    """
+    z = np.asarray(z, dtype=np.float64).reshape(-1)
+    c = np.asarray(clearance, dtype=np.float64).reshape(-1)
+    top = np.asarray(top, dtype=np.float64).reshape(-1)
+    if not (len(z) == len(c) == len(top)):
+        raise ValueError(f"raised_depths: z, clearance and top must have the same length, got {len(z)}, {len(c)}, {len(top)}")
+    with np.errstate(invalid="ignore"):
+        z_up = z + c - margin_m
+        need = np.maximum(min_bite_m, min_bite_fraction * (z - top))
+        raised = np.isfinite(c) & np.isfinite(top) & (c < -tolerance_m) & (z_up - top >= need)
+    return np.where(raised, z_up, z), raised
 
 
 def centre_in_stroke(

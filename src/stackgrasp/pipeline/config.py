@@ -50,6 +50,11 @@ class PipelineConfig:
             goes at least ``min_bite_m`` below the object's top but stays ``min_clearance_m`` above
             the corners' surface (``None``: off). Top-1 success of the simulated gripper on 354 held-out
             objects (``eval sim-grasps --scenes 138 --seed 1``, rank): 89.0 % with it, 87.0 % without.
+        raise_min_bite_m, raise_min_bite_fraction: with the collision-aware choice on, a colliding
+            grasp is raised until clear (``min_clearance_m`` above what stopped it) when its
+            fingertips stay ``max(raise_min_bite_m, raise_min_bite_fraction * bite)`` below the
+            target's top, ``bite`` being how far below it they were (the rule "Raise" of
+            :mod:`~stackgrasp.pipeline.collision`; ``None``: never raised).
         palm_margin_m: the TCP goes at most ``finger_length_m - palm_margin_m`` below the object's
             top (the bite cap of :mod:`~stackgrasp.pipeline.depth`).
         sweep_check: also check the strip the closing fingers sweep, off the target box
@@ -97,6 +102,8 @@ class PipelineConfig:
     palm_margin_m: float = 0.005
     min_bite_m: float | None = 0.008
     min_clearance_m: float = 0.002
+    raise_min_bite_m: float | None = 0.01
+    raise_min_bite_fraction: float = 0.5
     palm_along_m: float = 0.13
     palm_across_m: float = 0.04
     sweep_check: bool = True
@@ -146,6 +153,10 @@ class PipelineConfig:
         for name in ("palm_along_m", "palm_across_m"):
             if not getattr(self, name) > 0:
                 raise StackgraspError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.raise_min_bite_m is not None and not self.raise_min_bite_m >= 0:
+            raise StackgraspError(f"raise_min_bite_m must be >= 0 (metres, or None), got {self.raise_min_bite_m}")
+        if not 0.0 <= self.raise_min_bite_fraction <= 1.0:
+            raise StackgraspError(f"raise_min_bite_fraction must be in [0, 1], got {self.raise_min_bite_fraction}")
         if self.min_bite_m is not None and not self.min_bite_m >= 0:
             raise StackgraspError(f"min_bite_m must be >= 0 (or None), got {self.min_bite_m}")
         for name in ("palm_margin_m", "min_clearance_m", "collision_tolerance_m", "opening_margin_m", "grasp_depth_m", "surface_clearance_m", "crop_margin",

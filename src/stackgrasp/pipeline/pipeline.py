@@ -60,9 +60,10 @@ from stackgrasp.errors import StackgraspError
 from stackgrasp.models.detection.inference import predict_objects
 from stackgrasp.models.detection.yolo import YOLOv3
 from stackgrasp.models.grasp.detector import GraspDetector
-from stackgrasp.pipeline.collision import centre_in_stroke, collision_order, palm_clearance, sweep_clearance, zone_clearance
+from stackgrasp.pipeline.collision import (centre_in_stroke, collision_order, palm_clearance, raised_depths, sweep_clearance,
+                                             zone_clearance)
 from stackgrasp.pipeline.config import PipelineConfig
-from stackgrasp.pipeline.depth import grasp_depths, points_in_rbox
+from stackgrasp.pipeline.depth import grasp_depths, object_top, points_in_rbox
 from stackgrasp.pipeline.frames import Pinhole, check_rigid, grasp_poses, metres_per_pixel
 from stackgrasp.pipeline.models import load_detector, load_grasp_detector
 from stackgrasp.pipeline.occlusion import covered
@@ -301,15 +302,35 @@ class GraspPipeline:
             counts["centred"] = int(moved.sum())
         needed = r[:, 2] * metres_per_pixel(r[:, 4], z, intr) + cfg.opening_margin_m
         opening = np.minimum(needed, cfg.stroke_m)
-        clearance = zone_clearance(depth, r, z, opening, intr, cfg.finger_width_m, cfg.finger_thickness_m, cfg.zone_width)
-        if cfg.finger_length_m is not None:
-            palm = palm_clearance(depth, r, z, intr, cfg.finger_length_m, cfg.palm_along_m, cfg.palm_across_m)
-            clearance = np.where(np.isfinite(palm) & ~(clearance <= palm), palm, clearance)  # the smaller; NaN says nothing
-        if target_box is not None and cfg.sweep_check:
-            sweep = sweep_clearance(depth, r, z, opening, intr, target_box, cfg.finger_width_m, cfg.target_dilation)
-            clearance = np.where(np.isfinite(sweep) & ~(clearance <= sweep), sweep, clearance)
+
+        def clearance_at(keep: np.ndarray, zk: np.ndarray) -> np.ndarray:
+            rk, ok_ = r[keep], opening[keep]
+            c = zone_clearance(depth, rk, zk, ok_, intr, cfg.finger_width_m, cfg.finger_thickness_m, cfg.zone_width)
+            if cfg.finger_length_m is not None:
+                palm = palm_clearance(depth, rk, zk, intr, cfg.finger_length_m, cfg.palm_along_m, cfg.palm_across_m)
+                c = np.where(np.isfinite(palm) & ~(c <= palm), palm, c)  # the smaller; NaN says nothing
+            if target_box is not None and cfg.sweep_check:
+                sweep = sweep_clearance(depth, rk, zk, ok_, intr, target_box, cfg.finger_width_m, cfg.target_dilation)
+                c = np.where(np.isfinite(sweep) & ~(c <= sweep), sweep, c)
+            return c
+
+        clearance = clearance_at(np.ones(len(r), bool), z)
+        raised = np.zeros(len(r), bool)
+        if cfg.collision_aware != "off" and cfg.raise_min_bite_m is not None and len(r):
+            z_up, up = raised_depths(z, clearance, object_top(depth, r, target_box), cfg.collision_tolerance_m,
+                                     cfg.raise_min_bite_m, cfg.raise_min_bite_fraction, cfg.min_clearance_m)
+            if up.any():
+                c_up = clearance_at(up, z_up[up])
+                clear = ~(c_up < -cfg.collision_tolerance_m)  # checked again at the new height (pixel sizes change)
+                idx = np.flatnonzero(up)[clear]
+                z, clearance = z.copy(), clearance.copy()
+                z[idx], clearance[idx] = z_up[idx], c_up[clear]
+                raised[idx] = True
+                for i in idx:
+                    rules[i] = f"{rules[i]}-raised"
+                counts["raised"] = len(idx)
         collision = np.isfinite(clearance) & (clearance < -cfg.collision_tolerance_m)
-        order = collision_order(collision, cfg.collision_aware)
+        order = collision_order(collision, cfg.collision_aware, raised)
         counts["collisions"] = int(collision.sum())
         counts["rejected"] = len(r) - len(order)
         if cfg.max_grasps:
