@@ -199,7 +199,7 @@ def test_clear_never_moves_to_a_covered_detection():
 
     def on_target(rgb, depth, intr, T, det, k, times):  # stage 2 + 3D stand-in: only the covered bar has a free grasp
         tried.append(k)
-        return [SimpleNamespace(collision=k not in (0, 2))], None, {}, {}, k
+        return [SimpleNamespace(collision=k not in (0, 2), raised=False)], None, {}, {}, k
 
     for boxes, expected, order in ((np.stack([UNDER, OVER]), 1, [1]), (np.stack([UNDER, OVER, apart]), 2, [1, 2])):
         dets = {"boxes": boxes, "scores": np.linspace(0.9, 0.7, len(boxes)).astype(np.float32), "labels": np.zeros(len(boxes), np.int64)}
@@ -232,7 +232,7 @@ def test_clear_moves_only_to_a_detection_scoring_near_the_first(second_score, ra
 
     def on_target(rgb, depth, intr, T, det, k, times):
         seen.append(k)
-        return [SimpleNamespace(collision=k != 2)], None, {}, {}, k
+        return [SimpleNamespace(collision=k != 2, raised=False)], None, {}, {}, k
 
     dets = {"boxes": np.stack([UNDER, OVER, np.array([40.0, 170.0, 40.0, 20.0, 0.0])]),
             "scores": np.array([0.9, 0.8, second_score], np.float32), "labels": np.zeros(3, np.int64)}

@@ -519,6 +519,24 @@ def test_clear_target_choice(choice, candidates, second, target, tried, ratio):
         np.testing.assert_allclose(res.grasps[0].rect_px[:4], second_rect[:4], atol=1e-6)
 
 
+@pytest.mark.parametrize("second, target", [("clear", 1), ("blocked", 0)])
+def test_clear_moves_from_a_target_whose_only_grasp_had_to_be_raised(second, target):
+    """A grasp cleared by the raise does not hold ``clear`` on its target (all of a target's grasps colliding
+    says it may be covered): a clear grasp on the next detection wins; without one the first target stays,
+    with its raised grasp rather than the colliding one."""
+    rgb, depth = _scene()
+    depth[122:133, 80:121] = 0.585  # the neighbour under the bar's grasp 1.5 cm high: raisable
+    if second == "blocked":
+        depth[12:20, 24:37] = 0.50
+    pipe = _two_targets(np.array([30.0, 30.0, 20.0, 8.0, 90.0]), target_choice="clear", collision_aware="rank",
+                        clear_min_score_ratio=0.0)
+    res = pipe(rgb, depth, CAM, T_TOP_DOWN, detections=DETECTIONS)
+    assert res.target == target and res.counts["targets_tried"] == 2
+    g = res.grasps[0]
+    assert not g.collision and g.raised == (target == 0)
+    assert g.to_dict()["depth_rule"].endswith("-raised") == (target == 0)
+
+
 def test_target_choice_is_validated():
     with pytest.raises(StackgraspError, match="target_choice"):
         PipelineConfig(target_choice="random").validate()

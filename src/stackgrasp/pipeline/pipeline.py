@@ -8,8 +8,9 @@ Steps (the paper's Algorithm 1 up to the robot motion, DESIGN.md 8):
    (highest score, as in the paper); no detection -> no target, no grasps. With
    ``target_choice='clear'`` (collision-aware target choice) steps 2-4 run on the detections in
    score order, at most ``target_candidates`` of them, and the target is the first whose best
-   grasp is free of collisions (:mod:`~stackgrasp.pipeline.collision`); when none is, the first
-   detection stays the target. Only detections scoring at least ``clear_min_score_ratio`` times
+   grasp is free of collisions at its own depth (:mod:`~stackgrasp.pipeline.collision`; a grasp
+   cleared by the raise does not count: a target whose grasps all collide is often covered);
+   when none is, the first detection stays the target, with its raised grasp when it has one. Only detections scoring at least ``clear_min_score_ratio`` times
    the first one's are candidates besides it (a clear grasp on a less certain object is not
    worth the risk that it is not the top one). Tie-break: score order (the detector's own for equal scores).
    With ``cover_rise_m`` set, detections that the depth image shows covered by another
@@ -105,6 +106,11 @@ class Grasp3D:
     too_wide: bool
     clearance_m: float
     collision: bool
+
+    @property
+    def raised(self) -> bool:
+        """Cleared by the collision-aware raise (its ``depth_rule`` ends in ``-raised``)."""
+        return self.depth_rule.endswith("-raised")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -390,7 +396,7 @@ class GraspPipeline:
             trial = self._on_target(rgb, depth, intrinsics, T, det, k, times)
             counts["targets_tried"] += 1
             first = first or trial
-            if trial[0] and not trial[0][0].collision:
+            if trial[0] and not trial[0][0].collision and not trial[0][0].raised:
                 break
         else:
             trial = first
