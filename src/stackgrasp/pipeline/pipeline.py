@@ -10,8 +10,9 @@ Steps (the paper's Algorithm 1 up to the robot motion, DESIGN.md 8):
    score order, at most ``target_candidates`` of them, and the target is the first whose best
    grasp is free of collisions at its own depth (:mod:`~stackgrasp.pipeline.collision`; a grasp
    cleared by the raise does not count: a target whose grasps all collide is often covered);
-   when none is, the first detection stays the target, with its raised grasp when it has one. Only detections scoring at least ``clear_min_score_ratio`` times
-   the first one's are candidates besides it (a clear grasp on a less certain object is not
+   when none is, the first detection stays the target, with its raised grasp when it has one.
+   Only detections scoring at least ``clear_min_score_ratio`` times the first one's are
+   candidates besides it (a clear grasp on a less certain object is not
    worth the risk that it is not the top one). Tie-break: score order (the detector's own for equal scores).
    With ``cover_rise_m`` set, detections that the depth image shows covered by another
    detection (:mod:`~stackgrasp.pipeline.occlusion`) are not tried while an uncovered one is
