@@ -122,9 +122,55 @@ def test_an_object_tilted_over_another_is_not_covered_by_it():
     top = TABLE - 0.040 - 0.030 * (150 - (xx + 0.5)) / 100  # 40 mm high at the right end, 70 mm over the bar
     d[inside] = top[inside]
     boxes = np.stack([tilted, bar])
-    assert cover_area(d, boxes, 0, F, 0.008, occluder_margin_m=None) > 50e-6  # without the occluder check: covered
+    # against all of its own part and without the occluder check: covered
+    assert cover_area(d, boxes, 0, F, 0.008, occluder_margin_m=None, band_m=None) > 50e-6
+    assert cover_area(d, boxes, 0, F, 0.008, occluder_margin_m=None) == 0.0  # next to the bar it is as high: not
     assert not covered(d, boxes, F, 0.008, 50e-6)[0]
     assert covered(d, boxes, F, 0.008, 50e-6)[1]  # the bar is under it
+
+
+def _propped() -> tuple[np.ndarray, np.ndarray]:
+    """A thin pen lying on the table with its end propped on a block 25 mm high: along x, on the
+    table (x < 45), then rising steeply (45..60) onto the block (x >= 60); its box is 2 px wider
+    than the pen, so the block shows beside it where the boxes overlap. (depth, boxes [pen, block])."""
+    d = np.full((200, 200), TABLE, np.float32)
+    block = np.array([110.0, 100.0, 100.0, 60.0, 0.0])  # x 60..160, y 70..130
+    _paint(d, block, TABLE - 0.025)
+    xx = np.mgrid[0:200, 0:200][1] + 0.5
+    under = np.interp(xx, [45.0, 60.0], [0.0, 0.025])  # what the pen rests on: table, ramp, block
+    pen_px = _inside(d.shape, np.array([75.0, 100.0, 130.0, 6.0, 0.0]))  # x 10..140, 6 px wide
+    d[pen_px] = (TABLE - under - 0.007)[pen_px]
+    return d, np.stack([np.array([75.0, 100.0, 130.0, 8.0, 0.0]), block])
+
+
+def test_a_pen_propped_on_a_block_is_not_covered_by_the_block_beside_it():
+    """Against the pen's whole own part (mostly on the table), the block's surface beside it in the
+    overlap rises 25 mm: the pen would read covered. Next to the overlap the pen is already up on
+    the block, and the block shows nothing above it there."""
+    d, boxes = _propped()
+    assert covered(d, boxes, F, 0.008, 50e-6, band_m=None).tolist() == [True, False]  # the rule without the band
+    assert cover_area(d, boxes, 0, F, 0.008) == 0.0
+    assert covered(d, boxes, F, 0.008, 50e-6).tolist() == [False, False]  # a 7 mm pen on the block: below the 8 mm rise
+    flat = d.copy()  # a 20 mm bar lying flat on the block, overhanging it, covers the block, band or not
+    flat[_inside(d.shape, np.array([75.0, 100.0, 130.0, 6.0, 0.0]))] = TABLE - 0.045
+    assert covered(flat, boxes, F, 0.008, 50e-6).tolist() == [False, True]
+    assert covered(flat, boxes, F, 0.008, 50e-6, band_m=None).tolist() == [False, True]
+
+
+def test_the_band_takes_the_own_top_next_to_the_overlap():
+    """A bar under a crossing one, its own part high next to the crossing and low further away: the
+    crossing bar rises 10 mm above the bar's part next to it (covered with the band), yet not 8 mm
+    above its higher quarter overall when that is far from the crossing (here: nothing raised)."""
+    d = np.full((200, 200), TABLE, np.float32)
+    bar = np.array([100.0, 100.0, 160.0, 20.0, 0.0])  # x 20..180
+    inside = _inside(d.shape, bar)
+    xx = np.mgrid[0:200, 0:200][1] + 0.5
+    d[inside] = np.where(np.abs(xx - 100) < 25, 0.58, 0.565)[inside]  # low (20 mm) in the middle, 35 mm further out
+    over = np.array([100.0, 100.0, 120.0, 20.0, 90.0])  # across the middle (x 90..110)
+    d[_inside(d.shape, over)] = 0.57  # 10 mm above the bar's middle, 5 mm below its far parts
+    boxes = np.stack([bar, over])
+    assert covered(d, boxes, F, 0.008, 50e-6, band_m=0.012).tolist()[0]
+    assert not covered(d, boxes, F, 0.008, 50e-6, band_m=None)[0]
 
 
 def test_target_order_puts_covered_after_uncovered_and_avoided_after_both():
@@ -173,6 +219,10 @@ def test_cover_rise_and_area_are_validated():
         PipelineConfig(cover_rise_m=-0.001).validate()
     with pytest.raises(StackgraspError, match="cover_min_area_m2"):
         PipelineConfig(cover_min_area_m2=0.0).validate()
+    for band in (0.0, -0.01, float("nan"), float("inf")):
+        with pytest.raises(StackgraspError, match="cover_band_m"):
+            PipelineConfig(cover_band_m=band).validate()
+    assert PipelineConfig(cover_band_m=None).validate().cover_band_m is None
     assert PipelineConfig(cover_rise_m=None).validate().cover_rise_m is None
 
 

@@ -36,6 +36,8 @@ class PipelineConfig:
             surface more than ``cover_rise_m`` above its own top (:mod:`~stackgrasp.pipeline.occlusion`);
             covered detections among the first ``target_candidates`` are tried after the others
             (``cover_rise_m=None``: no test, the paper's order).
+        cover_band_m: the detection's own top is taken within this distance (metres) of the
+            overlap (``None``: over all of its part outside the other box).
         avoid_iou: a detection overlapping one of the caller's ``avoid_boxes`` at a rotated IoU
             above this is tried last (:mod:`~stackgrasp.pipeline.pipeline`).
         stroke_m: the gripper's widest opening (2F-85: 0.085 m); openings are clamped to it.
@@ -92,6 +94,7 @@ class PipelineConfig:
     clear_min_score_ratio: float = 0.9
     cover_rise_m: float | None = 0.008
     cover_min_area_m2: float = 50e-6
+    cover_band_m: float | None = 0.012
     avoid_iou: float = 0.5
     stroke_m: float = 0.085
     finger_width_m: float = 0.022
@@ -141,6 +144,8 @@ class PipelineConfig:
             raise StackgraspError(f"cover_rise_m must be >= 0 (or None), got {self.cover_rise_m}")
         if not self.cover_min_area_m2 > 0:
             raise StackgraspError(f"cover_min_area_m2 must be > 0 (m^2), got {self.cover_min_area_m2}")
+        if self.cover_band_m is not None and not 0 < self.cover_band_m < float("inf"):
+            raise StackgraspError(f"cover_band_m must be > 0 metres (or None), got {self.cover_band_m}")
         if not 0.0 <= self.avoid_iou < 1.0:
             raise StackgraspError(f"avoid_iou must be in [0, 1), got {self.avoid_iou}")
         if self.zone_width not in ("gripper", "rect"):

@@ -387,7 +387,7 @@ class GraspPipeline:
         if cfg.cover_rise_m is not None and detections is None and n > 1:
             t = time.perf_counter()
             cov = covered(depth, det["boxes"], (intrinsics.fx, intrinsics.fy), cfg.cover_rise_m, cfg.cover_min_area_m2,
-                          candidates=cfg.target_candidates, order=order, wanted=tries)
+                          candidates=cfg.target_candidates, order=order, wanted=tries, band_m=cfg.cover_band_m)
             counts["covered"] = int(cov.sum())
             times["stage1"] += time.perf_counter() - t
             order = [k for k in _order(avoided, cov) if not cov[k]] or order  # covered ones only when all are
