@@ -84,6 +84,24 @@ def test_folds_train_score_and_summarise(tiny_cornell, tmp_path):
     assert not part.complete and "PARTIAL" in format_folds(part)
     res = CliRunner().invoke(cli_main, ["eval", "grasp-model", "--folds", str(out)])
     assert res.exit_code == 2 and "2 of 3 folds" in res.output
+    # --finished: the folds that ran all their epochs, the others left out (fold 1 made unfinished)
+    ckpt = torch.load(out / "fold-1" / "last.pt", weights_only=False)
+    ckpt["train_state"]["epoch"] = 0
+    torch.save(ckpt, out / "fold-1" / "last.pt")
+    done = evaluate_folds(out, finished_only=True)
+    assert [f.fold for f in done.folds] == [0] and not done.complete
+    assert done.folds[0].correct == cv.folds[0].correct and "PARTIAL" in format_folds(done)
+    assert [f.fold for f in evaluate_folds(out, allow_partial=True).folds] == [0, 1]  # --partial scores it
+    res = CliRunner().invoke(cli_main, ["eval", "grasp-model", "--folds", str(out), "--finished", "--json", str(tmp_path / "f.json")])
+    assert res.exit_code == 0, res.output
+    assert [f["fold"] for f in json.loads((tmp_path / "f.json").read_text())["folds"]] == [0]
+    res = CliRunner().invoke(cli_main, ["eval", "grasp-model", "--folds", str(out), "--finished", "--partial"])
+    assert res.exit_code == 2 and "give one of them" in res.output
+    c0 = torch.load(out / "fold-0" / "last.pt", weights_only=False)
+    c0["train_state"]["epoch"] = 0
+    torch.save(c0, out / "fold-0" / "last.pt")
+    with pytest.raises(StackgraspError, match="no fold has finished"):
+        evaluate_folds(out, finished_only=True)
     # a fold whose last.pt is not a checkpoint (a copy cut short): one line naming it, exit code 2
     (out / "fold-1" / "last.pt").write_bytes(b"not a checkpoint")
     res = CliRunner().invoke(cli_main, ["eval", "grasp-model", "--folds", str(out), "--partial"])

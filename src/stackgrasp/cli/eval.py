@@ -156,6 +156,8 @@ def detections_cmd(
               help="Instead of --weights: a cross-validation folder (train grasp --folds); scores each fold's "
               "final weights on its test part and prints the fold table.")
 @click.option("--partial", is_flag=True, help="With --folds: also score unfinished or missing folds (marked PARTIAL).")
+@click.option("--finished", is_flag=True, help="With --folds: score only the folds that finished their epochs, "
+              "leaving the others out (marked PARTIAL when any is): the figures so far of runs under way.")
 @click.option("--split", type=click.Choice(["all", "val"]), default="all", show_default=True,
               help="all images of --data, or only the validation ids stored in the checkpoint.")
 @click.option("--pred-out", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -164,7 +166,7 @@ def detections_cmd(
 @click.option("--angle-threshold", type=float, default=30.0, show_default=True)
 @click.option("--iou-threshold", type=float, default=0.25, show_default=True)
 @backend_option
-def grasp_model_cmd(weights: Path | None, data: Path | None, folds_dir: Path | None, partial: bool, split: str,
+def grasp_model_cmd(weights: Path | None, data: Path | None, folds_dir: Path | None, partial: bool, finished: bool, split: str,
                     pred_out: Path | None, json_path: Path | None, angle_threshold: float, iou_threshold: float,
                     backend: str) -> None:
     """Run a grasp detector on a Cornell-layout folder, write its predictions, report GPSR.
@@ -176,9 +178,11 @@ def grasp_model_cmd(weights: Path | None, data: Path | None, folds_dir: Path | N
     if folds_dir is not None:
         if weights is not None:
             raise click.UsageError("give --weights or --folds, not both")
+        if partial and finished:
+            raise click.UsageError("--partial scores unfinished folds, --finished leaves them out: give one of them")
         from stackgrasp.engine.crossval import evaluate_folds, format_folds
 
-        cv = _run_reporting_warnings(lambda: evaluate_folds(folds_dir, data, allow_partial=partial,
+        cv = _run_reporting_warnings(lambda: evaluate_folds(folds_dir, data, allow_partial=partial, finished_only=finished,
                                                             angle_threshold=angle_threshold, iou_threshold=iou_threshold))
         click.echo(format_folds(cv))
         if json_path is not None:

@@ -128,6 +128,7 @@ def evaluate_folds(
     run_dir: str | PathLike[str],
     data_root: str | PathLike[str] | None = None,
     allow_partial: bool = False,
+    finished_only: bool = False,
     angle_threshold: float = 30.0,
     iou_threshold: float = 0.25,
     progress: bool = False,
@@ -139,11 +140,14 @@ def evaluate_folds(
         data_root: the Cornell folder (default: the one each run was trained on).
         allow_partial: score unfinished runs and missing folds too (``complete`` is then false);
             otherwise they are an error.
+        finished_only: leave unfinished runs out instead of scoring them (``complete`` is then
+            false; missing folds allowed): the figures so far of a cross-validation under way.
 
     Raises:
         MissingFileError: no ``fold-k/last.pt`` under ``run_dir``.
-        StackgraspError: a fold unfinished or missing (without ``allow_partial``), test parts
-            that overlap, or runs of different fold counts.
+        StackgraspError: a fold unfinished or missing (without ``allow_partial`` or
+            ``finished_only``), no finished fold (with ``finished_only``), test parts that overlap,
+            or runs of different fold counts.
     """
     from stackgrasp.data.formats import find_cornell_samples
     from stackgrasp.models.checkpoint import read_checkpoint, training_weights
@@ -172,6 +176,9 @@ def evaluate_folds(
         epochs_done = int(state.get("epoch", 0))
         epochs_total = int((state.get("train_config") or {}).get("epochs", epochs_done))
         if epochs_done < epochs_total:
+            if finished_only:
+                result.complete = False
+                continue
             if not allow_partial:
                 raise StackgraspError(f"{path}: fold {k} has run {epochs_done} of {epochs_total} epochs (resume it, or allow partial results)")
             result.complete = False
@@ -191,8 +198,10 @@ def evaluate_folds(
             fold=k, train_images=n_train, test_images=int(ev.images), correct=int(ev.correct),
             gpsr=float(ev.gpsr or 0.0), epochs=epochs_done, weights_source=training_weights(ckpt)[1],
         ))
+    if finished_only and not result.folds:
+        raise StackgraspError(f"{root}: no fold has finished its epochs yet")
     if n_folds is not None and len(result.folds) < n_folds:
-        if not allow_partial:
+        if not (allow_partial or finished_only):
             have = sorted(f.fold for f in result.folds)
             raise StackgraspError(f"{root}: {len(result.folds)} of {n_folds} folds trained (have {have})")
         result.complete = False
