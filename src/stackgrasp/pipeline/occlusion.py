@@ -94,14 +94,15 @@ def cover_area(depth: np.ndarray, boxes: np.ndarray, k: int, focal_px: tuple[flo
         overlap = a & other
         if overlap.sum() < min_overlap_px:
             continue
-        zi, za = d[overlap & valid], d[a & ~other & valid]
+        own = a & ~other & valid
+        zi, za = d[overlap & valid], d[own]
         if len(zi) < MIN_VALID or len(za) < max(MIN_VALID, MIN_OWN_SHARE * a.sum()):
             continue
         top = float(np.percentile(za, 25))
         if band_m is not None:
             band_px = band_m * np.sqrt(fx * fy) / float(np.median(za))
             near = cv2.distanceTransform((~overlap).astype(np.uint8), cv2.DIST_L2, 3) <= band_px
-            zn = d[a & ~other & valid & near]
+            zn = d[own & near]
             if len(zn) >= MIN_VALID:
                 top = float(np.percentile(zn, 25))
         raised = zi[zi < top - min_rise_m]
