@@ -13,7 +13,8 @@
 #   pretrained  5-fold CV of the same recipe started from the pretrained network
 #   choose      the two recipes on fold 0 with data.inner_val=0.2: validated on a fifth of fold 0's
 #               training part, its test part never seen (the choice that looks at no test part)
-#   final       the chosen recipe (CHOICE=scratch|pretrained) on all 530 views, no validation
+#   final       the chosen recipe on all 530 views, no validation (CHOICE=scratch|pretrained; default
+#               auto: the higher inner-validation GPSR of the choose step, a tie to the pretrained start)
 #
 # Needs ../shared/data/cornell-rgd-224. One CPU thread per run: THREADS=1 (two runs side by
 # side use both cores of a 2-core machine: e.g. STEP=scratch and STEP=pretrained at once).
@@ -54,7 +55,12 @@ if run choose; then
       "runs/choose-$recipe/results.json" "$recipe"
   done
 fi
-if run final && [ -n "${CHOICE:-}" ]; then
+if run final && [ "${CHOICE:-auto}" = auto ] && [ -f runs/choose-scratch/results.json ] && [ -f runs/choose-pretrained/results.json ]; then
+  # the choice's rule, fixed before its runs: the higher inner-validation GPSR, a tie to the pretrained start
+  CHOICE=$(python -c "import json; g = {r: json.load(open(f'runs/choose-{r}/results.json'))['history'][-1].get('val_gpsr') or 0 for r in ('scratch', 'pretrained')}; print('scratch' if g['scratch'] > g['pretrained'] else 'pretrained')")
+  echo "chosen on fold 0's inner validation: $CHOICE"
+fi
+if run final && [ -n "${CHOICE:-}" ] && [ "$CHOICE" != auto ]; then
   config=configs/grasp/cornell-rgd-224.yaml
   [ "$CHOICE" = pretrained ] && config=configs/grasp/cornell-rgd-224-finetune.yaml
   stackgrasp train grasp --config "$config" --out "runs/final-$CHOICE" "data.root=$CORNELL" data.split=all train.val_every=0 \
