@@ -148,3 +148,28 @@ def test_split_all_trains_on_every_image_without_validation(tiny_cornell, tmp_pa
     bad = load_config(GraspTrainConfig, None, [*base, "train.val_every=-1"])
     with pytest.raises(StackgraspError, match="val_every must be >= 0"):
         Trainer(GraspTrainTask(load_config(GraspTrainConfig, None, [*base, "train.val_every=0"])), bad.train, tmp_path / "neg", quiet=True).run()
+
+
+def test_eval_grasp_model_flags_a_score_on_its_own_training_images(tiny_cornell, tmp_path):
+    """A model trained on every image of a folder (data.split=all, the shipped recipe) scored on that
+    folder gives an in-sample figure: the CLI says so (and in the JSON); --split val has nothing to score."""
+    from stackgrasp.engine.grasp import train_grasp_run
+
+    out = tmp_path / "all"
+    train_grasp_run(None, [*TINY, f"data.root={tiny_cornell}", "data.split=all", "train.val_every=0"], out, quiet=True)
+    ckpt = torch.load(out / "last.pt", weights_only=False)
+    assert ckpt["split"]["val_ids"] == [] and ckpt["split"]["train_images"] == len(find_cornell_samples(tiny_cornell))
+    js = tmp_path / "all.json"
+    res = CliRunner().invoke(cli_main, ["eval", "grasp-model", "--weights", str(out / "last.pt"), "--data", str(tiny_cornell),
+                                        "--pred-out", str(tmp_path / "p"), "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    assert "in-sample" in res.output and json.loads(js.read_text())["in_sample"] is True
+    res = CliRunner().invoke(cli_main, ["eval", "grasp-model", "--weights", str(out / "last.pt"), "--data", str(tiny_cornell),
+                                        "--split", "val"])
+    assert res.exit_code == 2 and "stores no validation ids" in res.output
+
+    # a fold's weights on the whole folder: not its training set, no note
+    train_folds(None, [*TINY, f"data.root={tiny_cornell}"], tmp_path / "cv", folds=3, only=[0], quiet=True)
+    res = CliRunner().invoke(cli_main, ["eval", "grasp-model", "--weights", str(tmp_path / "cv" / "fold-0" / "last.pt"),
+                                        "--data", str(tiny_cornell), "--pred-out", str(tmp_path / "p"), "--json", str(js)])
+    assert res.exit_code == 0 and "in-sample" not in res.output and json.loads(js.read_text())["in_sample"] is False

@@ -196,17 +196,19 @@ def grasp_model_cmd(weights: Path | None, data: Path | None, folds_dir: Path | N
 
     from stackgrasp.errors import StackgraspError
     from stackgrasp.models.grasp.detector import load_grasp_model
-    from stackgrasp.models.grasp.evaluation import evaluate_grasp_model
+    from stackgrasp.data.formats import find_cornell_samples
+    from stackgrasp.models.grasp.evaluation import evaluate_grasp_model, in_sample
 
     from stackgrasp.models.onnx import on_backend
 
     model = on_backend(load_grasp_model(weights), weights, None if backend == "auto" else backend)
     ids = None
+    ckpt_split = torch.load(weights, map_location="cpu", weights_only=True).get("split") or {}
     if split == "val":
-        ckpt = torch.load(weights, map_location="cpu", weights_only=True)
-        ids = (ckpt.get("split") or {}).get("val_ids")
+        ids = ckpt_split.get("val_ids")
         if not ids:
-            raise StackgraspError(f"{weights}: the checkpoint stores no validation ids; use --split all")
+            raise StackgraspError(f"{weights}: the checkpoint stores no validation ids (it trained on every image of its "
+                                  "folder, or the file predates them); use --split all")
     pred_out = pred_out or Path("predictions") / f"{weights.stem}-{data.resolve().name}"
     t0 = time.perf_counter()
     res = _run_reporting_warnings(
@@ -222,9 +224,15 @@ def grasp_model_cmd(weights: Path | None, data: Path | None, folds_dir: Path | N
     ]
     click.echo(_table(["metric", "value"], rows))
     click.echo(f"predictions: {pred_out}")
+    scored = ids if ids is not None else [s.id for s in find_cornell_samples(data)]
+    trained_here = in_sample(ckpt_split, scored)
+    if trained_here:
+        click.echo(f"note: {weights.name} was trained on exactly these {len(scored)} images: an in-sample figure, not a test score "
+                   "(eval grasp-model --folds gives the cross-validated one)")
     if json_path is not None:
         out = res.to_json(per_image=False)
         out["split"] = split
+        out["in_sample"] = trained_here
         out["weights"] = str(weights)
         write_json_atomic(json_path, out)
         click.echo(f"wrote {json_path}")

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from os import PathLike
 from pathlib import Path
 
 from tqdm import tqdm
 
-from stackgrasp.data.cornell import load_cornell_input
+from stackgrasp.data.cornell import load_cornell_input, split_digest
 from stackgrasp.data.formats import CornellSample, find_cornell_samples, write_grasp_predictions
 from stackgrasp.errors import StackgraspError
 from stackgrasp.metrics.grasp import (
@@ -71,3 +71,15 @@ def evaluate_grasp_model(
     if ids is not None:
         gt = {k: v for k, v in gt.items() if k in wanted}
     return evaluate_grasps(load_grasp_predictions(pred_dir), gt, angle_threshold, iou_threshold)
+
+
+def in_sample(split: Mapping | None, ids: Sequence[str]) -> bool:
+    """Whether ``ids`` are exactly the images a checkpoint trained on, so that a GPSR on them is
+    an in-sample figure, not a test score.
+
+    ``split`` is the checkpoint's ``split`` record (``train_ids_sha``, a
+    :func:`~stackgrasp.data.cornell.split_digest` of its training ids); only the whole set can be
+    recognised from that fingerprint, not a partial overlap. ``False`` when nothing is recorded.
+    """
+    sha = (split or {}).get("train_ids_sha")
+    return bool(sha) and bool(ids) and sha == split_digest(list(ids))
