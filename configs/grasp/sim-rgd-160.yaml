@@ -4,6 +4,9 @@
 # depth from pcdNNNNd.tiff normalised per crop). Fine-tuned from the Cornell model (same trunk
 # and input layout); its anchors are kept (rescaled to this input size).
 name: g-resnet18
+# models/sim-grasp.pt's round 1 started from the cornell-rgd.pt of commit 94a8869 (200 epochs from scratch);
+# the file of that name is now issue 16's simulator-pretrained model: for round 1 as it ran,
+#   git show 94a8869:models/cornell-rgd.pt > cornell-rgd-r1.pt   and   weights=cornell-rgd-r1.pt
 weights: models/cornell-rgd.pt
 model:
   feature_stride: 16
