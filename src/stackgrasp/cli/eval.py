@@ -196,7 +196,6 @@ def grasp_model_cmd(weights: Path | None, data: Path | None, folds_dir: Path | N
 
     from stackgrasp.errors import StackgraspError
     from stackgrasp.models.grasp.detector import load_grasp_model
-    from stackgrasp.data.formats import find_cornell_samples
     from stackgrasp.models.grasp.evaluation import evaluate_grasp_model, in_sample
 
     from stackgrasp.models.onnx import on_backend
@@ -224,7 +223,7 @@ def grasp_model_cmd(weights: Path | None, data: Path | None, folds_dir: Path | N
     ]
     click.echo(_table(["metric", "value"], rows))
     click.echo(f"predictions: {pred_out}")
-    scored = ids if ids is not None else [s.id for s in find_cornell_samples(data)]
+    scored = [r.id for r in res.per_image] + list(res.images_without_gt)  # every image predicted on
     trained_here = in_sample(ckpt_split, scored)
     if trained_here:
         click.echo(f"note: {weights.name} was trained on exactly these {len(scored)} images: an in-sample figure, not a test score "
