@@ -19,7 +19,6 @@ The cached files are pickles this script wrote: load only your own.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pickle
 import sys
 import time
@@ -32,6 +31,7 @@ from stackgrasp.loop import LoopConfig, run_cell
 from stackgrasp.loop import referee as R
 from stackgrasp.pipeline import load_pipeline
 from stackgrasp.robot.sim import SimCell
+from stackgrasp.utils.config import load_config
 
 
 class _Stop(Exception):
@@ -69,10 +69,11 @@ def cache(pipe, out: Path, seeds: list[int], sizes: tuple[int, ...], trials: int
             print(f"{time.strftime('%H:%M:%S')} seed {seed}: {n} objects cached", flush=True)
 
 
-def choose(pipe, rec: dict, **changes) -> tuple[bool, dict]:
-    """Re-run the target choice on a cached frame (stage 1's cached detections) -> (correct, what was chosen)."""
+def choose(pipe, rec: dict, config=None) -> tuple[bool, dict]:
+    """Re-run the target choice on a cached frame (stage 1's cached detections), under ``config``
+    (a PipelineConfig; ``None``: the pipeline's) -> (correct, what was chosen)."""
     base = pipe.config
-    pipe.config = dataclasses.replace(base, **changes)
+    pipe.config = config or base
     pipe.detect = lambda rgb: rec["detections"]
     try:
         res = pipe(rec["rgb"], rec["depth"], rec["intrinsics"], rec["T_base_cam"])
@@ -97,27 +98,17 @@ def choose(pipe, rec: dict, **changes) -> tuple[bool, dict]:
                 "visible": vis, "correct_detections": better, "detections": len(det["scores"])}
 
 
-def _value(text: str):
-    if text == "None":
-        return None
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text
-
-
 def score(pipe, out: Path, seeds: list[int], variants: list[str], failures: bool) -> None:
-    sets = {"defaults": {}} | {v: {v.split("=", 1)[0]: _value(v.split("=", 1)[1])} for v in variants}
+    # each variant: the pipeline's config with one KEY=VALUE override, parsed and checked as configs are
+    sets = {"defaults": None} | {v: load_config(type(pipe.config), overrides=[v], base=pipe.config) for v in variants}
     for seed in seeds:
         files = sorted((out / f"s{seed}").glob("*.pkl"))
         if not files:
             sys.exit(f"error: no cached frames in {out / f's{seed}'} (run: cache --seeds {seed})")
         recs = {f.stem: pickle.loads(f.read_bytes()) for f in files}
         base = {key: choose(pipe, r) for key, r in recs.items()}
-        for name, changes in sets.items():
-            res = base if not changes else {key: choose(pipe, r, **changes) for key, r in recs.items()}
+        for name, config in sets.items():
+            res = base if config is None else {key: choose(pipe, r, config) for key, r in recs.items()}
             ok = sum(c for c, _ in res.values())
             won = sum(res[k][0] and not base[k][0] for k in res)
             lost = sum(base[k][0] and not res[k][0] for k in res)
@@ -149,10 +140,6 @@ def main() -> None:
     torch.set_num_threads(1)
     seeds = [int(s) for s in a.seeds.split(",")]
     pipe = bench_pipeline(tta=not a.no_tta)
-    fields = {f.name for f in dataclasses.fields(pipe.config)}
-    bad = [v for v in a.variants if "=" not in v or v.split("=", 1)[0] not in fields]
-    if bad:
-        sys.exit(f"error: --set {bad[0]}: expected KEY=VALUE with KEY a PipelineConfig field")
     if a.command == "cache":
         cache(pipe, a.out, seeds, parse_sizes(a.objects), a.trials)
     else:
@@ -160,4 +147,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from stackgrasp.errors import StackgraspError
+
+    try:
+        main()
+    except StackgraspError as err:  # e.g. --set with an unknown PipelineConfig field or a value of the wrong type
+        sys.exit(f"error: {err}")
