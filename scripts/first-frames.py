@@ -12,6 +12,7 @@ the piles won and lost against the defaults. `--failures` lists the defaults' mi
 
     python scripts/first-frames.py cache --seeds 0,2 --out runs/first-frames        # ~1.3 s per pile, 1 thread
     python scripts/first-frames.py score --seeds 0,2 --out runs/first-frames --set cover_rise_m=0.004 --failures
+    python scripts/first-frames.py score --seeds 0,2 --detector runs/det-hard/best.pt   # another stage 1 on the same frames
 
 The cached files are pickles this script wrote: load only your own.
 """
@@ -38,8 +39,8 @@ class _Stop(Exception):
     """Raised by the recording perception: the loop ends at its first frame."""
 
 
-def bench_pipeline(tta: bool = True, collision_aware: str = "on"):
-    cfg = SimBenchConfig(collision_aware=collision_aware, tta=tta, backend=None).validate()
+def bench_pipeline(tta: bool = True, collision_aware: str = "on", detector_weights: str | None = None):
+    cfg = SimBenchConfig(collision_aware=collision_aware, tta=tta, backend=None, detector_weights=detector_weights).validate()
     return load_pipeline(cfg.detector_weights, cfg.grasp_weights, cfg.pipeline_config(), backend=cfg.backend)
 
 
@@ -69,12 +70,14 @@ def cache(pipe, out: Path, seeds: list[int], sizes: tuple[int, ...], trials: int
             print(f"{time.strftime('%H:%M:%S')} seed {seed}: {n} objects cached", flush=True)
 
 
-def choose(pipe, rec: dict, config=None) -> tuple[bool, dict]:
-    """Re-run the target choice on a cached frame (stage 1's cached detections), under ``config``
-    (a PipelineConfig; ``None``: the pipeline's) -> (correct, what was chosen)."""
+def choose(pipe, rec: dict, config=None, detector=None) -> tuple[bool, dict]:
+    """Re-run the target choice on a cached frame (stage 1's cached detections, or those of
+    ``detector``, another pipeline's stage 1), under ``config`` (a PipelineConfig; ``None``: the
+    pipeline's) -> (correct, what was chosen)."""
     base = pipe.config
     pipe.config = config or base
-    pipe.detect = lambda rgb: rec["detections"]
+    dets = rec["detections"] if detector is None else detector.detect(rec["rgb"])
+    pipe.detect = lambda rgb: dets
     try:
         res = pipe(rec["rgb"], rec["depth"], rec["intrinsics"], rec["T_base_cam"])
     finally:
@@ -98,17 +101,20 @@ def choose(pipe, rec: dict, config=None) -> tuple[bool, dict]:
                 "visible": vis, "correct_detections": better, "detections": len(det["scores"])}
 
 
-def score(pipe, out: Path, seeds: list[int], variants: list[str], failures: bool) -> None:
-    # each variant: the pipeline's config with one KEY=VALUE override, parsed and checked as configs are
+def score(pipe, out: Path, seeds: list[int], variants: list[str], failures: bool, detectors: dict | None = None) -> None:
+    # each variant: the pipeline's config with one KEY=VALUE override, parsed and checked as configs are;
+    # each detector: the defaults with another stage 1 run on the cached frames
     sets = {"defaults": None} | {v: load_config(type(pipe.config), overrides=[v], base=pipe.config) for v in variants}
+    detectors = detectors or {}
     for seed in seeds:
         files = sorted((out / f"s{seed}").glob("*.pkl"))
         if not files:
             sys.exit(f"error: no cached frames in {out / f's{seed}'} (run: cache --seeds {seed})")
         recs = {f.stem: pickle.loads(f.read_bytes()) for f in files}
         base = {key: choose(pipe, r) for key, r in recs.items()}
-        for name, config in sets.items():
-            res = base if config is None else {key: choose(pipe, r, config) for key, r in recs.items()}
+        runs = [(name, config, None) for name, config in sets.items()] + [(name, None, d) for name, d in detectors.items()]
+        for name, config, det in runs:
+            res = base if config is None and det is None else {key: choose(pipe, r, config, det) for key, r in recs.items()}
             ok = sum(c for c, _ in res.values())
             won = sum(res[k][0] and not base[k][0] for k in res)
             lost = sum(base[k][0] and not res[k][0] for k in res)
@@ -136,6 +142,8 @@ def main() -> None:
                     help="a PipelineConfig variant to score beside the defaults (repeatable)")
     ap.add_argument("--failures", action="store_true", help="list the defaults' misses")
     ap.add_argument("--no-tta", action="store_true", help="stage 1 without TTA (cache)")
+    ap.add_argument("--detector", action="append", default=[], metavar="FILE",
+                    help="score: another stage-1 checkpoint, re-run on the cached frames beside the cached detections (repeatable)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -143,7 +151,8 @@ def main() -> None:
     if a.command == "cache":
         cache(pipe, a.out, seeds, parse_sizes(a.objects), a.trials)
     else:
-        score(pipe, a.out, seeds, a.variants, a.failures)
+        dets = {f"detector={f}": bench_pipeline(tta=not a.no_tta, detector_weights=f) for f in a.detector}
+        score(pipe, a.out, seeds, a.variants, a.failures, dets)
 
 
 if __name__ == "__main__":

@@ -139,6 +139,8 @@ def test_top_labels_drop_occluded_objects_full_keeps_them(tiny_dota):
     assert top[0][1]["labels"].tolist() == [0, 1] and full[0][1]["labels"].tolist() == [0, 0, 1]
     assert torch.equal(top[0][0], full[0][0])
     assert torch.allclose(top[0][1]["boxes"], full[0][1]["boxes"][1:])
+    # the occluded object rides along as a hard negative; 'full' has none
+    assert torch.allclose(top[0][1]["occluded"], full[0][1]["boxes"][:1]) and full[0][1]["occluded"].shape == (0, 5)
 
 
 def test_axis_aligned_targets_are_hulls(tiny_dota):
@@ -165,6 +167,13 @@ def test_augmentation_moves_boxes_with_the_pixels_and_is_seeded(tiny_dota):
         assert float(rbox_iou(block.double().numpy(), fitted[None])[0, 0]) > 0.6
     a, b = ds[1], ds[1]
     assert torch.equal(a[0], b[0]) and torch.equal(a[1]["boxes"], b[1]["boxes"])
+    # the occluded objects move with the same augmentation: targets + occluded = every object
+    full = DotaDetectionDataset(tiny_dota, "train", input_size=64, labels="full", augment=aug, seed=3)
+    for index in range(3):
+        t, f = ds[index][1], full[index][1]
+        both = torch.cat([t["boxes"], t["occluded"]])
+        assert len(both) == len(f["boxes"]) and len(t["occluded"]) >= 1
+        assert all(torch.isclose(f["boxes"], row, atol=1e-4).all(1).any() for row in both)
     ds.set_epoch(1)
     assert not torch.equal(ds[1][0], a[0])
     # colour jitter keeps float32 in [0, 1]

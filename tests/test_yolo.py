@@ -140,6 +140,8 @@ def test_registry_and_config_validation():
         YOLOv3(YOLOModelConfig(theta_encoding="sin"))
     with pytest.raises(StackgraspError, match="class names"):
         YOLOv3(YOLOModelConfig(num_classes=3, class_names=["a", "b"]))
+    with pytest.raises(StackgraspError, match="occluded_noobj_weight"):
+        YOLOv3(YOLOModelConfig(occluded_noobj_weight=-2.0))
     m = build_yolo_model("r-yolov3-tiny", width=0.25, class_names=["pen", "knife"])
     assert m.config.num_classes == 2 and m.class_names == ["pen", "knife"]
     # rotated models use anchors as (long, short): w is the box's long side
@@ -305,19 +307,45 @@ def test_loss_equals_manual_computation(theta_encoding):
     assert float(loss["loss"]) == pytest.approx((box + conf + cls + theta) / 2, rel=1e-5)
 
 
+def _anchor_1_onto_the_gt(outs, image: int, d: int) -> None:
+    """Image ``image``'s anchor 1 (64x64) of cell (0, 1) decodes exactly onto ``(40, 20, 40, 20, 45)``."""
+    outs[0][image, d + 0, 0, 1] = _logit(40 / 32 - 1)
+    outs[0][image, d + 1, 0, 1] = _logit(20 / 32)
+    outs[0][image, d + 2, 0, 1] = math.log(40 / 64)
+    outs[0][image, d + 3, 0, 1] = math.log(20 / 64)
+    outs[0][image, d + 4, 0, 1] = math.log(0.25 / 0.75)  # sigmoid -> 0.25 = 45 / 180
+
+
 def test_loss_ignores_good_unassigned_predictions():
     coder, grid, outs, target = _one_scale_case()
     d = coder.layout.per_anchor
     # anchor 1 (64x64) of the GT's cell moved and shrunk onto the GT (IoU 1): not a positive, ignored
-    outs[0][0, d + 0, 0, 1] = _logit(40 / 32 - 1)
-    outs[0][0, d + 1, 0, 1] = _logit(20 / 32)
-    outs[0][0, d + 2, 0, 1] = math.log(40 / 64)
-    outs[0][0, d + 3, 0, 1] = math.log(20 / 64)
-    outs[0][0, d + 4, 0, 1] = math.log(0.25 / 0.75)  # sigmoid -> 0.25 = 45 / 180
+    _anchor_1_onto_the_gt(outs, 0, d)
     full = YOLOLoss(coder, YOLOTargetAssigner(), ignore_threshold=1.0)(outs, target, grid)
     ign = YOLOLoss(coder, YOLOTargetAssigner(), ignore_threshold=0.5)(outs, target, grid)
     assert int(ign["num_ignored"]) == 1 and int(full["num_ignored"]) == 0
     assert float(full["loss_conf"] - ign["loss_conf"]) == pytest.approx(0.5 * 0.25 / 2, rel=1e-5)
+
+
+def test_loss_weights_no_object_terms_on_occluded_objects():
+    coder, grid, outs, target = _one_scale_case()
+    d = coder.layout.per_anchor
+    # image 1 has no target; its anchor 1 of cell (0, 1) decodes onto an occluded object (IoU 1)
+    _anchor_1_onto_the_gt(outs, 1, d)
+    occluded = [{**target[0], "occluded": torch.zeros((0, 5))},
+                {**target[1], "occluded": torch.tensor([[40.0, 20.0, 40.0, 20.0, 45.0]])}]
+    plain = YOLOLoss(coder, YOLOTargetAssigner(), ignore_threshold=0.5)(outs, target, grid)
+    same = YOLOLoss(coder, YOLOTargetAssigner(), ignore_threshold=0.5)(outs, occluded, grid)
+    hard = YOLOLoss(coder, YOLOTargetAssigner(), ignore_threshold=0.5, occluded_noobj_weight=5.0)(outs, occluded, grid)
+    assert float(same["loss_conf"]) == pytest.approx(float(plain["loss_conf"]), rel=1e-6)  # weight 1: the paper's loss
+    # one negative at C = 0.5 (mse 0.25, lambda_noobj 0.5) now counts 5 times, over a batch of 2
+    assert float(hard["loss_conf"] - plain["loss_conf"]) == pytest.approx(4 * 0.5 * 0.25 / 2, rel=1e-5)
+    # an occluded object far from every prediction changes nothing
+    far = [{**t, "occluded": torch.tensor([[500.0, 500.0, 40.0, 20.0, 0.0]])} for t in target]
+    assert float(YOLOLoss(coder, YOLOTargetAssigner(), occluded_noobj_weight=5.0)(outs, far, grid)["loss"]) == pytest.approx(
+        float(plain["loss"]), rel=1e-6)
+    with pytest.raises(StackgraspError, match="occluded_noobj_weight"):
+        YOLOLoss(coder, YOLOTargetAssigner(), occluded_noobj_weight=-1.0)
 
 
 def test_loss_without_ground_truth_is_finite_and_trains():

@@ -9,9 +9,12 @@ A dataset folder (the simulator's layout, :mod:`stackgrasp.simulation.dataset`):
     masks/, scenes/        optional (simulated sets): instance masks for exact cut-outs
 
 A sample is ``(image (3, S, S) float32 RGB in [0, 1], {'boxes': (G, 5) float32, 'labels': (G,)
-int64})`` with boxes ``(cx, cy, w, h, theta)`` in input pixels (``S`` = the model's input size),
+int64, 'occluded': (K, 5) float32})`` with boxes ``(cx, cy, w, h, theta)`` in input pixels (``S`` = the model's input size),
 ``w >= h`` and ``theta`` in ``[0, 180)`` degrees CCW on screen; in ``axis_aligned`` mode the boxes
 are the axis-aligned hulls ``(cx, cy, w, h, 0)`` of the rotated ones (the plain-YOLOv3 baseline).
+``occluded`` holds the objects that are not targets (with ``labels='top'``, the occluded ones;
+none with ``'full'``), transformed like the targets: the loss's hard negatives
+(:class:`~stackgrasp.models.detection.loss.YOLOLoss`, ``occluded_noobj_weight``).
 
 Preprocessing is a **letterbox**: the image is resized (aspect kept, ``INTER_AREA`` when
 shrinking) so that its longer side is ``S`` and centred on a grey (127) square, as darknet does.
@@ -581,7 +584,9 @@ class DotaDetectionDataset(Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, index]) if self.augment is not None else None
         image, corners, cls, difficult = self.raw(index, rng)
         keep = self._keep(difficult)
-        corners, cls = corners[keep], cls[keep]
+        n_kept = int(keep.sum())
+        # the occluded objects ride along (after the kept ones) for the loss's hard negatives
+        corners, cls = np.concatenate([corners[keep], corners[~keep]]), np.concatenate([cls[keep], cls[~keep]])
         size = self.input_size
         if rng is not None:
             m = _random_matrix(self.augment, size, not self.axis_aligned, rng)  # type: ignore[arg-type]
@@ -598,9 +603,11 @@ class DotaDetectionDataset(Dataset):
         x = image.astype(np.float32) / np.float32(255.0)
         if rng is not None:
             x = _colour(x, self.augment, rng)  # type: ignore[arg-type]
+        kept = np.arange(len(boxes)) < n_kept
         target = {
-            "boxes": torch.from_numpy(boxes[inside].astype(np.float32)).reshape(-1, 5),
-            "labels": torch.from_numpy(cls[inside].astype(np.int64)).reshape(-1),
+            "boxes": torch.from_numpy(boxes[inside & kept].astype(np.float32)).reshape(-1, 5),
+            "labels": torch.from_numpy(cls[inside & kept].astype(np.int64)).reshape(-1),
+            "occluded": torch.from_numpy(boxes[inside & ~kept].astype(np.float32)).reshape(-1, 5),
         }
         return _to_tensor(x), target
 

@@ -10,6 +10,12 @@ scales and averaged over the images of the batch:
   (eq. 3). ``noobj`` = neither assigned nor ignored (best IoU with a ground truth above
   ``ignore_threshold``, :func:`~stackgrasp.models.detection.target.ignore_mask`).
   ``conf_loss='bce'`` uses binary cross-entropy instead (what darknet's gradient amounts to).
+  **Hard negatives** (beyond the paper): a no-object prediction whose decoded box has IoU above
+  ``ignore_threshold`` with one of the image's *occluded* objects (``targets[b]['occluded']``,
+  objects that are not targets under top-layer labels) has its no-object term weighted by
+  ``occluded_noobj_weight`` (1: the paper's loss). An object a few percent under another looks
+  almost like a top-layer one, and a lone no-object term among thousands of easy background
+  ones barely moves the detector's score on it.
 * ``L_class = lambda_cls * sum_pos sum_c BCE(p_c, 1[c = label])``: independent logistic
   classifiers, YOLOv3 practice. The paper's eq. 4 writes the *square* of the per-class
   log-likelihood (without its minus sign); taken literally its gradient vanishes near the
@@ -45,6 +51,8 @@ class YOLOLoss:
         lambda_coord, lambda_noobj, lambda_theta, lambda_cls: term weights (paper: 5, 0.5, 1; 1).
         ignore_threshold: no no-object penalty above this IoU (paper 0.5; darknet cfg 0.7).
         conf_loss: ``'mse'`` (eq. 3) or ``'bce'``.
+        occluded_noobj_weight: weight of the no-object term of predictions on occluded objects
+            (module docstring; ``>= 0``, 1 = unweighted).
     """
 
     def __init__(
@@ -57,9 +65,13 @@ class YOLOLoss:
         lambda_cls: float = 1.0,
         ignore_threshold: float = 0.5,
         conf_loss: str = "mse",
+        occluded_noobj_weight: float = 1.0,
     ):
         if conf_loss not in CONF_LOSSES:
             raise StackgraspError(f"conf_loss must be one of {', '.join(CONF_LOSSES)}, got {conf_loss!r}")
+        if not occluded_noobj_weight >= 0:
+            raise StackgraspError(f"occluded_noobj_weight must be >= 0, got {occluded_noobj_weight}")
+        self.occluded_noobj_weight = float(occluded_noobj_weight)
         self.box_coder = box_coder
         self.assigner = assigner
         self.lambda_coord = lambda_coord
@@ -74,7 +86,8 @@ class YOLOLoss:
     ) -> dict[str, torch.Tensor]:
         """Args:
             outputs: per scale ``(B, A_s D, H_s, W_s)`` raw head outputs, coarsest first.
-            targets: per image ``{'boxes': (G, 5), 'labels': (G,)}`` in input pixels.
+            targets: per image ``{'boxes': (G, 5), 'labels': (G,)}`` in input pixels, optionally
+                ``'occluded': (K, 5)`` (the hard negatives; used when ``occluded_noobj_weight != 1``).
             grid: the outputs' :class:`YOLOGrid`.
         """
         pred = self.box_coder.flatten(outputs).float()  # (B, N, D)
@@ -90,6 +103,13 @@ class YOLOLoss:
         pos = torch.zeros(pred.shape[:2], dtype=torch.bool, device=pred.device)
         pos[assigned.batch, assigned.index] = True
         noobj = ~pos & ~ignored
+        noobj_w = None  # per-prediction no-object weight, (B, N), or None (all 1)
+        if self.occluded_noobj_weight != 1.0:
+            occ = _occluded_boxes(targets, self.box_coder.rotated, layout.num_classes, pred.device)
+            if any(len(o) for o in occ):
+                with torch.no_grad():
+                    hard = ignore_mask(decoded, occ, self.ignore_threshold, self.box_coder.rotated)
+                noobj_w = torch.where(hard, self.occluded_noobj_weight, 1.0).to(pred.dtype)
 
         p = pred[assigned.batch, assigned.index]  # (P, D)
         t = self.box_coder.encode_box(assigned.boxes, assigned.index, grid)
@@ -101,11 +121,12 @@ class YOLOLoss:
         if self.conf_loss == "mse":
             c = torch.sigmoid(conf_logit)
             loss_obj = (c[pos] - 1.0).pow(2).sum()
-            loss_noobj = c[noobj].pow(2).sum()
+            neg = c[noobj].pow(2)
         else:
             pos_logit, neg_logit = conf_logit[pos], conf_logit[noobj]
             loss_obj = F.binary_cross_entropy_with_logits(pos_logit, torch.ones_like(pos_logit), reduction="sum")
-            loss_noobj = F.binary_cross_entropy_with_logits(neg_logit, torch.zeros_like(neg_logit), reduction="sum")
+            neg = F.binary_cross_entropy_with_logits(neg_logit, torch.zeros_like(neg_logit), reduction="none")
+        loss_noobj = (neg * noobj_w[noobj]).sum() if noobj_w is not None else neg.sum()
         loss_conf = loss_obj + self.lambda_noobj * loss_noobj
 
         cls_logit = p[:, layout.classes]
@@ -130,3 +151,15 @@ class YOLOLoss:
             "num_pos": torch.tensor(assigned.num_positives, device=pred.device),
             "num_ignored": (ignored & ~pos).sum(),
         }
+
+
+def _occluded_boxes(
+    targets: Sequence[Mapping[str, torch.Tensor]], rotated: bool, num_classes: int, device: torch.device
+) -> list[torch.Tensor]:
+    """Per image the normalised ``(K, 5)`` boxes of ``targets[b]['occluded']`` (none when absent)."""
+    fake = []
+    for t in targets:
+        occ = torch.as_tensor(t.get("occluded", torch.zeros((0, 5))), dtype=torch.float32).reshape(-1, 5)
+        fake.append({"boxes": occ, "labels": torch.zeros(len(occ), dtype=torch.long)})
+    boxes, _ = prepare_targets(fake, rotated, num_classes)
+    return [b.to(device) for b in boxes]

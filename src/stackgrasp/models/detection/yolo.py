@@ -176,6 +176,7 @@ class YOLOModelConfig:
     lambda_cls: float = 1.0
     conf_loss: str = "mse"  # mse (eq. 3) | bce
     ignore_threshold: float = 0.5  # paper 0.5; darknet yolov3.cfg 0.7
+    occluded_noobj_weight: float = 1.0  # no-object weight on occluded objects (hard negatives); 1 = paper
     # decoding
     conf_threshold: float = 0.25
     nms_threshold: float = 0.45
@@ -226,6 +227,8 @@ class YOLOModelConfig:
                 f"backbone {self.backbone} has {self.num_scales} output scales "
                 f"but anchor_masks has {len(self.anchor_masks)}"
             )
+        if not self.occluded_noobj_weight >= 0:
+            raise StackgraspError(f"occluded_noobj_weight must be >= 0, got {self.occluded_noobj_weight}")
         for name in ("ignore_threshold", "conf_threshold", "nms_threshold"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -288,6 +291,7 @@ class YOLOv3(nn.Module):
             config.lambda_cls,
             config.ignore_threshold,
             config.conf_loss,
+            config.occluded_noobj_weight,
         )
         self.postprocess = YOLOPostProcessor(
             self.box_coder, config.conf_threshold, config.nms_threshold, config.pre_nms_top_k,
