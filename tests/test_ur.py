@@ -268,3 +268,44 @@ def test_missing_ur_rtde_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "rtde_control", None)
     with pytest.raises(RobotError, match=r'the UR arm needs ur_rtde .*pip install "stackgrasp\[robot\]"'):
         require_ur_rtde()
+
+
+class _TornReceive:
+    """An RTDE receive interface whose first packet is half stored: the emergency stop's flag is
+    set, its safety mode is still NORMAL (each getter of ur_rtde reads the field stored last)."""
+
+    def __init__(self, torn_reads: int):
+        self.reads = 0
+        self.torn_reads = torn_reads
+
+    def isConnected(self):
+        return True
+
+    def getRobotMode(self):
+        self.reads += 1
+        return 3  # POWER_OFF
+
+    def getSafetyMode(self):
+        return 1 if self.reads <= self.torn_reads else 7  # NORMAL, then ROBOT_EMERGENCY_STOP
+
+    def isProtectiveStopped(self):
+        return False
+
+    def isEmergencyStopped(self):
+        return True
+
+    def getRuntimeState(self):
+        return 1
+
+
+def test_status_reads_until_two_reads_agree():
+    import threading
+
+    arm = object.__new__(URArm)  # no controller: only the state read is under test
+    arm.host, arm._lock, arm._ctrl = "10.0.0.2", threading.RLock(), None
+    arm._recv = _TornReceive(torn_reads=1)
+    st = arm.status()
+    assert st.safety_mode == 7 and st.emergency_stop and arm._recv.reads == 3  # torn, new, new again: agreed
+    assert st.safety_mode_name == "ROBOT_EMERGENCY_STOP"
+    arm._recv = _TornReceive(torn_reads=0)
+    assert arm.status().safety_mode == 7 and arm._recv.reads == 2  # a steady state costs two reads

@@ -84,6 +84,7 @@ SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 
                 13: "SYSTEM_THREE_POSITION_ENABLING_STOP"}
 """RTDE ``safety_mode`` values."""
 MODE_RUNNING = 7
+STATUS_READS = 5  # URArm.status: reads of the state fields until two in a row agree
 SAFETY_OK = (1, 2)
 SAFETY_PROTECTIVE, SAFETY_EMERGENCY = 3, (6, 7)
 RUNTIME_PLAYING = 2
@@ -274,15 +275,30 @@ class URArm(Arm):
                     and (self._ctrl is None or self._ctrl.isConnected()))
 
     def status(self) -> URStatus:
-        """Robot mode, safety mode and whether the control script runs; :class:`RobotError` when the connection is lost."""
+        """Robot mode, safety mode and whether the control script runs; :class:`RobotError` when the connection is lost.
+
+        The receive interface stores each field of a packet as it arrives, so five getters in a row
+        can straddle two packets (an emergency stop's flag set, its safety mode not yet): the
+        fields are read until two reads in a row agree (at most ``STATUS_READS`` reads; the last
+        one then).
+        """
         with self._lock:
             if self._recv is None:
                 raise self._error("the arm is closed")
             if not self._connected():
                 raise self._error("lost the connection (RTDE)")
-            return URStatus(int(self._recv.getRobotMode()), int(self._recv.getSafetyMode()),
-                            bool(self._recv.isProtectiveStopped()), bool(self._recv.isEmergencyStopped()),
-                            int(self._recv.getRuntimeState()) == RUNTIME_PLAYING)
+            last = self._read_status()
+            for _ in range(STATUS_READS - 1):
+                st = self._read_status()
+                if st == last:
+                    break
+                last = st
+            return last
+
+    def _read_status(self) -> URStatus:
+        r = self._recv
+        return URStatus(int(r.getRobotMode()), int(r.getSafetyMode()), bool(r.isProtectiveStopped()),
+                        bool(r.isEmergencyStopped()), int(r.getRuntimeState()) == RUNTIME_PLAYING)
 
     def pose(self) -> np.ndarray:
         """``T_base_hand`` ``(4, 4)`` from ``getActualTCPPose`` (the controller's TCP is the hand: module docstring)."""
