@@ -583,10 +583,7 @@ class DotaDetectionDataset(Dataset):
     def __getitem__(self, index: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         rng = np.random.default_rng([self.seed, self.epoch, index]) if self.augment is not None else None
         image, corners, cls, difficult = self.raw(index, rng)
-        keep = self._keep(difficult)
-        n_kept = int(keep.sum())
-        # the occluded objects ride along (after the kept ones) for the loss's hard negatives
-        corners, cls = np.concatenate([corners[keep], corners[~keep]]), np.concatenate([cls[keep], cls[~keep]])
+        keep = self._keep(difficult)  # targets; the others ride along for the loss's hard negatives
         size = self.input_size
         if rng is not None:
             m = _random_matrix(self.augment, size, not self.axis_aligned, rng)  # type: ignore[arg-type]
@@ -603,11 +600,10 @@ class DotaDetectionDataset(Dataset):
         x = image.astype(np.float32) / np.float32(255.0)
         if rng is not None:
             x = _colour(x, self.augment, rng)  # type: ignore[arg-type]
-        kept = np.arange(len(boxes)) < n_kept
         target = {
-            "boxes": torch.from_numpy(boxes[inside & kept].astype(np.float32)).reshape(-1, 5),
-            "labels": torch.from_numpy(cls[inside & kept].astype(np.int64)).reshape(-1),
-            "occluded": torch.from_numpy(boxes[inside & ~kept].astype(np.float32)).reshape(-1, 5),
+            "boxes": torch.from_numpy(boxes[inside & keep].astype(np.float32)).reshape(-1, 5),
+            "labels": torch.from_numpy(cls[inside & keep].astype(np.int64)).reshape(-1),
+            "occluded": torch.from_numpy(boxes[inside & ~keep].astype(np.float32)).reshape(-1, 5),
         }
         return _to_tensor(x), target
 
