@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Stage 1's target choice on the first frame of every `bench sim` pile, without the physics.
+"""The first frame (stage 1's target choice) and the first attempt of every `bench sim` pile.
 
 A pile's `detection_success` (and so its HGSR) hangs on the target chosen in its first frame.
 `cache` builds each pile of `bench sim --seed S` (the same trial seeds), moves the arm to the
@@ -13,6 +13,18 @@ the piles won and lost against the defaults. `--failures` lists the defaults' mi
     python scripts/first-frames.py cache --seeds 0,2 --out runs/first-frames        # ~1.3 s per pile, 1 thread
     python scripts/first-frames.py score --seeds 0,2 --out runs/first-frames --set cover_rise_m=0.004 --failures
     python scripts/first-frames.py score --seeds 0,2 --detector runs/det-hard/best.pt   # another stage 1 on the same frames
+    python scripts/first-frames.py attempt --seeds 0 --set KEY=VALUE --part 0/2   # the first attempt of each pile, executed
+
+`attempt` builds each pile again and runs the loop for one attempt (stage 1's detections from the
+cache, the rest as the bench: stage 2, the choice, the physics), so a pile's HGSR verdict is the
+bench's (checked: the defaults on seed 2 give the 2-8 object HGSR of `bench sim --seed 2` run on
+the same code, pile by pile); ~2 s per pile on one thread. Variants: `KEY=VALUE` of
+`PipelineConfig`, `loop:KEY=VALUE` of `LoopConfig`, `grasp_tta=VIEW+VIEW...` (a trial: stage 2's
+grasps re-scored by their agreement over views of the crop). A pipeline variant whose executed
+grasp on a pile is the defaults' (same target box, rectangle, depth and opening) takes the
+defaults' row ("reused"): the simulation is deterministic, so only changed piles are simulated.
+Rows go to OUT/attempts/sS/VARIANT/nN_tTTT.json (resumable; `--part K/M` takes every M-th pile
+from the K-th, for parallel processes); then each variant is compared with the defaults.
 
 The cached files are pickles this script wrote: load only your own.
 """
@@ -20,6 +32,7 @@ The cached files are pickles this script wrote: load only your own.
 from __future__ import annotations
 
 import argparse
+import json
 import pickle
 import sys
 import time
@@ -131,9 +144,151 @@ def score(pipe, out: Path, seeds: list[int], variants: list[str], failures: bool
                           f"IoU {info.get('iou', 0):.2f}{vis}; correct detections {info.get('correct_detections')} of {info.get('detections')}")
 
 
+def _variant_dir(name: str) -> str:
+    return "defaults" if name == "defaults" else name.replace("/", "_").replace("=", "-").replace(":", "_")
+
+
+def attempt(pipe, out: Path, seeds: list[int], variants: list[str], part: tuple[int, int]) -> None:
+    """Execute the first attempt of every cached pile under each variant (module docstring)."""
+    # a variant: KEY=VALUE of PipelineConfig, or loop:KEY=VALUE of LoopConfig (the loop's settings of the attempt)
+    sets = {"defaults": (pipe.config, {}, None)}
+    for v in variants:
+        if v.startswith("grasp_tta="):
+            sets[v] = (pipe.config, {}, tuple(v.split("=", 1)[1].split("+")))
+            continue
+        if v.startswith("loop:"):
+            lc = load_config(LoopConfig, overrides=[v[5:]])
+            key = v[5:].split("=", 1)[0]
+            sets[v] = (pipe.config, {key: getattr(lc, key)}, None)
+        else:
+            sets[v] = (load_config(type(pipe.config), overrides=[v], base=pipe.config), {}, None)
+    base_cfg = pipe.config
+    for seed in seeds:
+        files = sorted((out / f"s{seed}").glob("*.pkl"))
+        if not files:
+            sys.exit(f"error: no cached frames in {out / f's{seed}'} (run: cache --seeds {seed})")
+        k, m = part
+        for name, (config, loop_set, gviews) in sets.items():
+            if gviews:
+                pipe.grasps_in_crop = _grasp_tta(pipe, gviews)
+            t0, done = time.perf_counter(), 0
+            for f in files[k::m]:
+                path = out / "attempts" / f"s{seed}" / _variant_dir(name) / f"{f.stem}.json"
+                if path.exists():
+                    continue
+                rec = pickle.loads(f.read_bytes())
+                n, t = (int(v) for v in f.stem[1:].split("_t"))
+                pipe.config = config
+                pipe.detect = lambda rgb, _d=rec["detections"]: _d  # one frame is perceived: the cached one
+                same = _same_first_grasp(pipe, rec, out / "attempts" / f"s{seed}" / "defaults" / f"{f.stem}.json") if name != "defaults" and not loop_set else None
+                if same is not None:  # the same pile and the same executed grasp: the same (deterministic) attempt
+                    pipe.config = base_cfg
+                    del pipe.detect
+                    _write_row(path, {**same, "reused": True})
+                    continue
+                try:
+                    with SimCell.from_pile(n, trial_seed(seed, n, t)) as cell:
+                        res = run_cell(cell, pipe, LoopConfig.for_cell(cell.config.motion, max_attempts=1, **loop_set))
+                finally:
+                    pipe.config = base_cfg
+                    del pipe.detect
+                row = res.rows[0]
+                g = row.grasp or {}
+                info = {"n": n, "trial": t, "hgsr": res.summary["hgsr"], "detection_success": res.summary["detection_success"],
+                        "outcome": row.outcome, "cause": row.cause, "target": (row.target or {}).get("name"),
+                        "rank": g.get("rank"), "rect_px": g.get("rect_px"), "score": g.get("score"), "collision": g.get("collision"),
+                        "clearance_m": g.get("clearance_m"), "opening_m": g.get("opening_m"), "depth_m": g.get("depth_m"),
+                        "target_box": (row.target or {}).get("box"), "touches": (row.erroneous_touches or {}).get("count"),
+                        "n_grasps": row.n_grasps}
+                _write_row(path, info)
+                done += 1
+            if gviews:
+                del pipe.grasps_in_crop
+            print(f"{time.strftime('%H:%M:%S')} seed {seed} {name}: {done} piles in {time.perf_counter() - t0:.0f} s", flush=True)
+        _compare_attempts(out, seed, list(sets))
+
+
+def _write_row(path: Path, row: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(row))
+    tmp.replace(path)
+
+
+def _grasp_tta(pipe, views: tuple[str, ...]):
+    """Stage 2 re-scored by agreement over crop views (trial): each identity-view grasp's score becomes the
+    mean over views of the best score of a grasp in that view matching it (angle within 30 deg, IoU > 0.25)."""
+    import numpy as np
+
+    from stackgrasp.data.transforms import transform_grasps
+    from stackgrasp.geometry import rbox_iou_fast
+    from stackgrasp.models.detection.tta import apply_view, view_matrix
+
+    @torch.inference_mode()
+    def grasps_in_crop(crop):
+        x = torch.from_numpy(np.ascontiguousarray(crop.image.transpose(2, 0, 1)))[None]
+        size = x.shape[-1]
+        per_view = []
+        for v in views:
+            (det,) = pipe.grasp_model(apply_view(x, v).contiguous())
+            r = det["grasps"].double().numpy().reshape(-1, 5)
+            inv = np.linalg.inv(np.vstack([view_matrix(v, size), [0.0, 0.0, 1.0]]))
+            per_view.append((transform_grasps(r, inv[:2]) if len(r) else r, det["scores"].double().numpy().reshape(-1)))
+        base, base_s = per_view[0]
+        if not len(base):
+            return transform_grasps(base, crop.inverse), base_s.astype(np.float32)
+        fused = np.zeros(len(base))
+        for r, sc in per_view:
+            if not len(r):
+                continue
+            iou = np.asarray(rbox_iou_fast(base, r))
+            dang = np.abs((base[:, None, 4] - r[None, :, 4] + 90.0) % 180.0 - 90.0)
+            m = (iou > 0.25) & (dang < 30.0)
+            fused += np.where(m, sc[None, :], 0.0).max(1)
+        fused /= len(per_view)
+        o = np.argsort(-fused, kind="stable")
+        return transform_grasps(base[o], crop.inverse), fused[o].astype(np.float32)
+
+    return grasps_in_crop
+
+
+def _same_first_grasp(pipe, rec: dict, default_row: Path):
+    """The defaults' row when the pipeline (its present config) would execute the very grasp the defaults did."""
+    import numpy as np
+
+    if not default_row.exists():
+        return None
+    row = json.loads(default_row.read_text())
+    res = pipe(rec["rgb"], rec["depth"], rec["intrinsics"], rec["T_base_cam"])
+    if res.target is None or not res.grasps or row["rect_px"] is None:
+        return None
+    g = res.grasps[0]
+    box = res.detections["boxes"][int(res.target)]
+    if (np.allclose(g.rect_px, row["rect_px"], atol=1e-6) and np.allclose(box, row["target_box"], atol=1e-3)
+            and abs(g.depth_m - row["depth_m"]) < 1e-9 and abs(g.opening_m - row["opening_m"]) < 1e-9):
+        return row
+    return None
+
+
+def _compare_attempts(out: Path, seed: int, names: list[str]) -> None:
+    rows = {name: {p.stem: json.loads(p.read_text()) for p in (out / "attempts" / f"s{seed}" / _variant_dir(name)).glob("*.json")}
+            for name in names}
+    base = rows["defaults"]
+    for name, r in rows.items():
+        keys = sorted(set(r) & set(base))
+        ok = sum(bool(r[k]["hgsr"]) for k in keys)
+        won = sum(bool(r[k]["hgsr"]) and not base[k]["hgsr"] for k in keys)
+        lost = sum(base[k]["hgsr"] and not r[k]["hgsr"] for k in keys)
+        by: dict[int, list[bool]] = {}
+        for k in keys:
+            by.setdefault(r[k]["n"], []).append(bool(r[k]["hgsr"]))
+        sizes = " ".join(f"{n}: {100 * sum(v) / len(v):.1f}" for n, v in sorted(by.items()))
+        print(f"seed {seed}  {name:28s} HGSR {ok} / {len(keys)}  (won {won}, lost {lost})  by size {sizes}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("command", choices=["cache", "score"])
+    ap.add_argument("command", choices=["cache", "score", "attempt"])
     ap.add_argument("--seeds", default="0", help="bench sim seeds, comma-separated")
     ap.add_argument("--objects", default="2-8", help="pile sizes (as bench sim --objects)")
     ap.add_argument("--trials", type=int, default=40)
@@ -144,12 +299,16 @@ def main() -> None:
     ap.add_argument("--no-tta", action="store_true", help="stage 1 without TTA (cache)")
     ap.add_argument("--detector", action="append", default=[], metavar="FILE",
                     help="score: another stage-1 checkpoint, re-run on the cached frames beside the cached detections (repeatable)")
+    ap.add_argument("--part", default="0/1", metavar="K/M", help="attempt: every M-th pile from the K-th")
     a = ap.parse_args()
     torch.set_num_threads(1)
     seeds = [int(s) for s in a.seeds.split(",")]
     pipe = bench_pipeline(tta=not a.no_tta)
     if a.command == "cache":
         cache(pipe, a.out, seeds, parse_sizes(a.objects), a.trials)
+    elif a.command == "attempt":
+        k, m = (int(v) for v in a.part.split("/"))
+        attempt(pipe, a.out, seeds, a.variants, (k, m))
     else:
         dets = {f"detector={f}": bench_pipeline(tta=not a.no_tta, detector_weights=f) for f in a.detector}
         score(pipe, a.out, seeds, a.variants, a.failures, dets)
