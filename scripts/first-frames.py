@@ -46,6 +46,7 @@ from stackgrasp.loop import referee as R
 from stackgrasp.pipeline import load_pipeline
 from stackgrasp.robot.sim import SimCell
 from stackgrasp.utils.config import load_config
+from stackgrasp.utils.io import write_bytes_atomic, write_json_atomic
 
 
 class _Stop(Exception):
@@ -76,10 +77,7 @@ def cache(pipe, out: Path, seeds: list[int], sizes: tuple[int, ...], trials: int
                         run_cell(cell, perceive, LoopConfig.for_cell(cell.config.motion, max_attempts=1))
                     except _Stop:
                         pass
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(".tmp")
-                tmp.write_bytes(pickle.dumps(rec))
-                tmp.replace(path)
+                write_bytes_atomic(path, pickle.dumps(rec))
             print(f"{time.strftime('%H:%M:%S')} seed {seed}: {n} objects cached", flush=True)
 
 
@@ -180,13 +178,12 @@ def attempt(pipe, out: Path, seeds: list[int], variants: list[str], part: tuple[
                 n, t = (int(v) for v in f.stem[1:].split("_t"))
                 pipe.config = config
                 pipe.detect = lambda rgb, _d=rec["detections"]: _d  # one frame is perceived: the cached one
-                same = _same_first_grasp(pipe, rec, out / "attempts" / f"s{seed}" / "defaults" / f"{f.stem}.json") if name != "defaults" and not loop_set else None
-                if same is not None:  # the same pile and the same executed grasp: the same (deterministic) attempt
-                    pipe.config = base_cfg
-                    del pipe.detect
-                    _write_row(path, {**same, "reused": True})
-                    continue
                 try:
+                    default_row = out / "attempts" / f"s{seed}" / "defaults" / f"{f.stem}.json"
+                    same = _same_first_grasp(pipe, rec, default_row) if name != "defaults" and not loop_set else None
+                    if same is not None:  # the same pile and the same executed grasp: the same (deterministic) attempt
+                        write_json_atomic(path, {**same, "reused": True})
+                        continue
                     with SimCell.from_pile(n, trial_seed(seed, n, t)) as cell:
                         res = run_cell(cell, pipe, LoopConfig.for_cell(cell.config.motion, max_attempts=1, **loop_set))
                 finally:
@@ -200,7 +197,7 @@ def attempt(pipe, out: Path, seeds: list[int], variants: list[str], part: tuple[
                         "clearance_m": g.get("clearance_m"), "opening_m": g.get("opening_m"), "depth_m": g.get("depth_m"),
                         "target_box": (row.target or {}).get("box"), "touches": (row.erroneous_touches or {}).get("count"),
                         "n_grasps": row.n_grasps}
-                _write_row(path, info)
+                write_json_atomic(path, info)
                 done += 1
             if gviews:
                 del pipe.grasps_in_crop
@@ -208,20 +205,14 @@ def attempt(pipe, out: Path, seeds: list[int], variants: list[str], part: tuple[
         _compare_attempts(out, seed, list(sets))
 
 
-def _write_row(path: Path, row: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(row))
-    tmp.replace(path)
-
-
 def _grasp_tta(pipe, views: tuple[str, ...]):
     """Stage 2 re-scored by agreement over crop views (trial): each identity-view grasp's score becomes the
-    mean over views of the best score of a grasp in that view matching it (angle within 30 deg, IoU > 0.25)."""
+    mean over views of the best score of a grasp in that view matching it (Cornell's rule: angle within 30 deg, IoU > 0.25)."""
     import numpy as np
 
     from stackgrasp.data.transforms import transform_grasps
-    from stackgrasp.geometry import rbox_iou_fast
+    from stackgrasp.geometry import angle_diff, rbox_iou_fast
+    from stackgrasp.metrics.grasp import ANGLE_THRESHOLD, IOU_THRESHOLD
     from stackgrasp.models.detection.tta import apply_view, view_matrix
 
     @torch.inference_mode()
@@ -242,8 +233,7 @@ def _grasp_tta(pipe, views: tuple[str, ...]):
             if not len(r):
                 continue
             iou = np.asarray(rbox_iou_fast(base, r))
-            dang = np.abs((base[:, None, 4] - r[None, :, 4] + 90.0) % 180.0 - 90.0)
-            m = (iou > 0.25) & (dang < 30.0)
+            m = (iou > IOU_THRESHOLD) & (angle_diff(base[:, None, 4], r[None, :, 4]) < ANGLE_THRESHOLD)
             fused += np.where(m, sc[None, :], 0.0).max(1)
         fused /= len(per_view)
         o = np.argsort(-fused, kind="stable")
@@ -286,6 +276,16 @@ def _compare_attempts(out: Path, seed: int, names: list[str]) -> None:
         print(f"seed {seed}  {name:28s} HGSR {ok} / {len(keys)}  (won {won}, lost {lost})  by size {sizes}")
 
 
+def _part(spec: str) -> tuple[int, int]:
+    try:
+        k, m = (int(v) for v in spec.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected K/M (whole numbers, 0 <= K < M), got {spec!r}") from None
+    if not 0 <= k < m:
+        raise argparse.ArgumentTypeError(f"expected K/M with 0 <= K < M, got {spec!r}")
+    return k, m
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("command", choices=["cache", "score", "attempt"])
@@ -299,7 +299,7 @@ def main() -> None:
     ap.add_argument("--no-tta", action="store_true", help="stage 1 without TTA (cache)")
     ap.add_argument("--detector", action="append", default=[], metavar="FILE",
                     help="score: another stage-1 checkpoint, re-run on the cached frames beside the cached detections (repeatable)")
-    ap.add_argument("--part", default="0/1", metavar="K/M", help="attempt: every M-th pile from the K-th")
+    ap.add_argument("--part", default=(0, 1), type=_part, metavar="K/M", help="attempt: every M-th pile from the K-th")
     a = ap.parse_args()
     torch.set_num_threads(1)
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -307,8 +307,7 @@ def main() -> None:
     if a.command == "cache":
         cache(pipe, a.out, seeds, parse_sizes(a.objects), a.trials)
     elif a.command == "attempt":
-        k, m = (int(v) for v in a.part.split("/"))
-        attempt(pipe, a.out, seeds, a.variants, (k, m))
+        attempt(pipe, a.out, seeds, a.variants, a.part)
     else:
         dets = {f"detector={f}": bench_pipeline(tta=not a.no_tta, detector_weights=f) for f in a.detector}
         score(pipe, a.out, seeds, a.variants, a.failures, dets)
